@@ -1,0 +1,7 @@
+# @package _global_
+# Dueling DPN (paper Eq. 16-17): V and A streams, A ≙ (1/η)·log π.
+defaults:
+  - dpn
+algo:
+  name: ddpn
+  dueling: true

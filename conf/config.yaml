@@ -1,0 +1,55 @@
+# dpnlab — top-level config. Defaults live here and in the config groups, nowhere else.
+# Order matters: later entries override earlier ones (the task sets its paper table,
+# an experiment preset overrides the task, the command line overrides everything).
+defaults:
+  - _self_
+  - algo: ddpn
+  - task: reacher
+  - init: none
+  - experiment: null
+
+seed: 0
+eta: 1.0              # η, inverse temperature of the KL-regularised update (the task sets the paper's value)
+iterations: 16        # I
+device: auto          # auto | cpu | cuda | cuda:N | mps
+threads: 2            # torch intra-op threads (use 1 per job when jobs run in parallel)
+resume: null          # a run dir or an MLflow run id (see README: reliability)
+
+learn:
+  episodes: 5         # M   episodes per iteration
+  steps: 30           # T   steps per episode (episodes end by truncation)
+  memory: 450         # E   local memory D (FIFO, newest E transitions)
+  target_updates: 2   # N   target-network updates per UpdatePNetwork
+  epochs: 80          # U   epochs over D per target update
+  demo_samples: 300   # L   demonstration transitions for init=demo
+  init_updates: 20    # K   target updates at initialisation (Algorithm 2)
+  batch_size: 32
+  gamma: 0.99         # (ours: the paper gives none)
+  lr: 1.0e-4
+  optimizer: adam     # adam | rmsprop
+  loss_threshold: 0.0 # >0: stop a sub-problem early when an epoch's mean loss is below it
+  update_every: episode  # step | episode | iteration   (algo sets its own default)
+  eval_episodes: 1    # greedy episodes per iteration for eval/avg_reward
+
+tracking:
+  uri: null           # null = sqlite:///<abs>/runs/mlflow.db ; or http://host:port
+  experiment: null    # null = the task's experiment name
+  artifacts: null     # null = <abs>/runs/artifacts (only used with the embedded store)
+  checkpoint: true    # save the final checkpoint as an artifact
+
+hydra:
+  job:
+    name: train
+    chdir: false
+  run:
+    dir: runs/hydra/${now:%Y-%m-%d}/${now:%H-%M-%S}-${task.name}-${algo.name}-s${seed}
+  sweep:
+    dir: runs/sweeps/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}-${algo.name}-eta${eta}-s${seed}
+  callbacks:
+    sweep_summary:
+      _target_: dpnlab.cli.SweepSummary
+
+demo:
+  mode: scripted      # scripted | human   (dpnlab demo)
+  out: null           # default runs/demos/<task>-<mode>-L<L>.npz

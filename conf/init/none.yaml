@@ -1,0 +1,3 @@
+# Algorithm 1: start from a randomly initialised network.
+name: none
+demo_file: null

@@ -1,0 +1,19 @@
+# @package _global_
+# Paper Table 1: n-DOF manipulator reaching task (section 5.1).
+# (a) the MDP lives in tasks/reacher.py; (b) the DPN parameters are set here.
+# Keys under `task:` other than name/env_id/experiment are passed to the env constructor.
+task:
+  name: reacher
+  env_id: dpnlab/Reacher-v0
+  experiment: reacher-${task.n_dof}dof
+  n_dof: 5
+eta: 1.0            # η
+iterations: 16      # I: 16 x 5 x 30 = 2400 samples, the paper's budget
+learn:
+  episodes: 5       # M
+  steps: 30         # T
+  memory: 450       # E
+  target_updates: 2 # N
+  epochs: 80        # U
+  demo_samples: 300 # L
+  init_updates: 20  # K

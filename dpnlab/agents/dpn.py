@@ -1,0 +1,45 @@
+"""Deep P-Network and Dueling DPN (the paper's §4): DQN with DPP's target operator.
+
+Like PFRL's ``agents/dpp.py``, DPN is a small subclass of DQN. What changes:
+
+* the teaching signal: Eq. 13, ``y = P(s,a;θ⁻) − L_η P(s;θ⁻) + r + γ L_η P(s';θ⁻)``;
+* the policy: actions are sampled from ``softmax(η P)`` (Eq. 11), no ε;
+* the value read from the net: ``V = L_η P`` (Eq. 10), used by the Bellman error.
+
+The schedule (Algorithm 1's per-episode ``UpdatePNetwork`` over local memory D) is the
+config's ``learn.update_every``, shared with DQN.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dpnlab import targets
+from dpnlab.agents import dqn
+from dpnlab.memory import Batch
+
+
+class Agent(dqn.Agent):
+    head = "p"
+
+    def policy_probs(self, out: torch.Tensor) -> torch.Tensor:
+        return targets.policy(out, self.eta)
+
+    def state_value(self, out: torch.Tensor) -> torch.Tensor:
+        return targets.soft_value(out, self.eta, self.algo.operator)
+
+    def act(self, obs: np.ndarray, greedy: bool = False) -> int:
+        out = self.outputs(torch.from_numpy(np.asarray(obs))[None])[0]
+        if greedy:
+            return int(out.argmax())
+        probs = self.policy_probs(out.double()).cpu().numpy()
+        return int(self.rng.choice(self.n_actions, p=probs / probs.sum()))
+
+    @torch.no_grad()
+    def teaching_signal(self, batch: Batch) -> torch.Tensor:
+        p_s = self.outputs(batch.obs, self.target)
+        p_next = self.outputs(batch.next_obs, self.target)
+        d = self.device
+        return targets.dpn_signal(p_s, batch.actions.to(d), batch.rewards.to(d), p_next,
+                                  batch.terminated.to(d), self.eta, self.learn.gamma, self.algo.operator)

@@ -1,0 +1,160 @@
+"""DQN and Dueling DQN (Mnih et al. 2015; Wang et al. 2016), the paper's baselines (Eq. 4).
+
+Read top to bottom: acting (ε-greedy) first, then learning. Learning comes in two schedules,
+both here so that :class:`dpnlab.agents.dpn.Agent` can inherit them unchanged:
+
+* :meth:`Agent.learn_step` — one gradient step per env step on a minibatch of the global
+  replay, target copy every ``algo.target_every`` env steps (classic DQN);
+* :meth:`Agent.update` — ``UpdatePNetwork(θ, θ⁻, D, N)`` of the paper's Algorithm 1:
+  N sub-problems, each U epochs over D against a fixed θ⁻, then θ⁻ ← θ.
+
+The only thing DPN changes is :meth:`teaching_signal` (and the policy read from the net).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from dpnlab import targets
+from dpnlab.memory import Batch, Memory
+from dpnlab.nets import ImageNet
+
+SIGNAL_CHUNK = 512  # rows per no-grad forward pass when computing the signals for all of D
+
+
+class Agent:
+    """DQN: ε-greedy acting on Q(s,·;θ), targets r + γ max Q(s',·;θ⁻)."""
+
+    head = "q"
+
+    def __init__(self, cfg: Any, obs_shape: tuple[int, int, int], n_actions: int,
+                 device: torch.device, total_steps: int):
+        self.algo, self.learn, self.eta = cfg.algo, cfg.learn, float(cfg.eta)
+        self.n_actions, self.device, self.total_steps = n_actions, device, max(1, total_steps)
+        head = ("dueling_" if self.algo.dueling else "") + self.head
+        torch.manual_seed(cfg.seed)
+        self.net = ImageNet(obs_shape, n_actions, head, self.eta).to(device)
+        self.target = copy.deepcopy(self.net).requires_grad_(False)
+        if self.learn.optimizer == "adam":
+            self.optim = torch.optim.Adam(self.net.parameters(), lr=self.learn.lr)
+        else:  # rmsprop as in Nature DQN
+            self.optim = torch.optim.RMSprop(self.net.parameters(), lr=self.learn.lr, alpha=0.95, eps=0.01)
+        self.gen = torch.Generator().manual_seed(cfg.seed)       # minibatch shuffles
+        self.rng = np.random.default_rng(cfg.seed + 1)           # action sampling
+        self.env_steps = 0      # transitions observed (drives ε)
+        self.grad_steps = 0
+
+    # ----------------------------------------------------------------- acting (policy)
+    def epsilon(self) -> float:
+        """Linear from ε_start to ε_end over ``epsilon_fraction`` of the run's sample budget."""
+        frac = min(1.0, self.env_steps / (self.algo.epsilon_fraction * self.total_steps))
+        return self.algo.epsilon_start + frac * (self.algo.epsilon_end - self.algo.epsilon_start)
+
+    @torch.no_grad()
+    def outputs(self, obs: torch.Tensor, net: torch.nn.Module | None = None) -> torch.Tensor:
+        """Network outputs (Q or P) for a uint8 batch, computed in chunks without gradients."""
+        net = net or self.net
+        return torch.cat([net(chunk.to(self.device)) for chunk in obs.split(SIGNAL_CHUNK)])
+
+    def policy_probs(self, out: torch.Tensor) -> torch.Tensor:
+        """The acting policy's action distribution given the net's outputs (ε-greedy here)."""
+        eps = self.epsilon()
+        greedy = F.one_hot(out.argmax(-1), self.n_actions).float()
+        return eps / self.n_actions + (1.0 - eps) * greedy
+
+    def state_value(self, out: torch.Tensor) -> torch.Tensor:
+        """V(s) = E_π Q(s,a) under the acting policy (the paper's Bellman-error definition)."""
+        return (self.policy_probs(out) * out).sum(-1)
+
+    def act(self, obs: np.ndarray, greedy: bool = False) -> int:
+        if not greedy and self.rng.random() < self.epsilon():
+            return int(self.rng.integers(self.n_actions))
+        out = self.outputs(torch.from_numpy(np.asarray(obs))[None])
+        return int(out.argmax(-1)[0])
+
+    # ----------------------------------------------------------------- learning
+    @torch.no_grad()
+    def teaching_signal(self, batch: Batch) -> torch.Tensor:
+        """Eq. 4: y = r + γ·max_a' Q(s',a';θ⁻) (no bootstrap from terminal states)."""
+        q_next = self.outputs(batch.next_obs, self.target)
+        return targets.dqn_signal(q_next, batch.rewards.to(self.device), batch.terminated.to(self.device),
+                                  self.learn.gamma)
+
+    def loss(self, pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        if getattr(self.algo, "loss", "mse") == "huber":
+            return F.smooth_l1_loss(pred, y)
+        return F.mse_loss(pred, y)
+
+    def descend(self, batch: Batch, y: torch.Tensor) -> torch.Tensor:
+        """One gradient step on (y − P̂(s,a;θ))²; returns the detached loss."""
+        pred = self.net(batch.obs.to(self.device)).gather(1, batch.actions.to(self.device)[:, None])[:, 0]
+        loss = self.loss(pred, y)
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optim.step()
+        self.grad_steps += 1
+        return loss.detach()
+
+    def sync_target(self) -> None:
+        self.target.load_state_dict(self.net.state_dict())
+
+    def observe(self, n: int = 1) -> None:
+        self.env_steps += n
+
+    def learn_step(self, memory: Memory) -> float | None:
+        """Classic DQN schedule: one minibatch step per env step once a minibatch is stored."""
+        if len(memory) < self.learn.batch_size:
+            return None
+        batch = memory.sample(self.learn.batch_size, self.gen)
+        loss = self.descend(batch, self.teaching_signal(batch))
+        if self.env_steps % self.algo.target_every == 0:
+            self.sync_target()
+        return float(loss)
+
+    def update(self, memory: Memory, n_updates: int, precompute: bool = True) -> float:
+        """UpdatePNetwork(θ, θ⁻, D, N) (Algorithm 1); returns the mean minibatch loss.
+
+        θ⁻ is fixed within a sub-problem, so the teaching signals for all of D are computed
+        once per target update (``precompute``): the same maths as recomputing them per
+        minibatch, at a fraction of the forward passes (see bench/bench_update.py).
+        """
+        data = memory.all()
+        losses: list[torch.Tensor] = []
+        for _ in range(n_updates):
+            y_all = self.teaching_signal(data) if precompute else None
+            for _epoch in range(self.learn.epochs):
+                perm = torch.randperm(len(data), generator=self.gen)
+                epoch_losses = []
+                for idx in perm.split(self.learn.batch_size):
+                    mb = data.index(idx)
+                    y = y_all[idx.to(y_all.device)] if precompute else self.teaching_signal(mb)
+                    epoch_losses.append(self.descend(mb, y))
+                losses.extend(epoch_losses)
+                if self.learn.loss_threshold > 0 and float(torch.stack(epoch_losses).mean()) < self.learn.loss_threshold:
+                    break
+            self.sync_target()
+        return float(torch.stack(losses).mean()) if losses else float("nan")
+
+    def initialise(self, memory: Memory, n_updates: int) -> float:
+        """Algorithm 2's prior-policy initialisation: UpdatePNetwork on the demonstrations in D."""
+        return self.update(memory, n_updates)
+
+    # ----------------------------------------------------------------- state (checkpoints)
+    def state_dict(self) -> dict:
+        return {"net": self.net.state_dict(), "target": self.target.state_dict(),
+                "optim": self.optim.state_dict(), "gen": self.gen.get_state(),
+                "rng": self.rng.bit_generator.state, "env_steps": self.env_steps,
+                "grad_steps": self.grad_steps}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["net"])
+        self.target.load_state_dict(state["target"])
+        self.optim.load_state_dict(state["optim"])
+        self.gen.set_state(state["gen"])
+        self.rng.bit_generator.state = state["rng"]
+        self.env_steps, self.grad_steps = int(state["env_steps"]), int(state["grad_steps"])

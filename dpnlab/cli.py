@@ -1,0 +1,293 @@
+"""``dpnlab`` command line: ``train``, ``sweep``, ``demo``, ``ui``.
+
+``train``/``sweep``/``demo`` are one ``@hydra.main`` app each; the console script picks the
+subcommand, rewrites ``sys.argv`` (``sweep`` adds ``--multirun``) and calls it, so Hydra's
+multirun, launchers (joblib, submitit) and output dirs all work. Errors in the user's input
+are one line on stderr and exit code 2, raised before any MLflow run exists.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig, OmegaConf
+
+from dpnlab.config import Config, ConfigError, to_flat_params, validate
+from dpnlab.demos import DemoError
+
+log = logging.getLogger("dpnlab")
+USAGE = """usage: dpnlab <command> [hydra overrides...]
+
+commands:
+  train   one run            dpnlab train task=reacher algo=ddpn task.n_dof=15 seed=1
+  sweep   Hydra multirun     dpnlab sweep eta=0.01,0.1,1 seed=0,1,2 algo=dpn,ddpn [hydra/launcher=joblib]
+  demo    record demos       dpnlab demo task=reacher learn.demo_samples=300 [demo.mode=human] [demo.out=FILE]
+  ui      MLflow UI          dpnlab ui [--port 5000] [--uri sqlite:///...]
+
+options of the Hydra commands: --cfg job (print the config), --help (Hydra's help), -m/--multirun
+"""
+
+_job_started = False   # set once a Hydra job function is entered: distinguishes override errors
+SUMMARY = "summary.json"
+
+
+def _fail(msg: str, code: int = 2) -> None:
+    print(f"dpnlab: error: {msg}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def _output_dir() -> Path:
+    try:
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:  # outside @hydra.main (Compose API in tests)
+        from dpnlab.tracking import runs_root
+        return runs_root() / "jobs" / time.strftime("%Y%m%d-%H%M%S")
+
+
+def _hydra_tags() -> dict[str, str]:
+    try:
+        hc = HydraConfig.get()
+    except ValueError:
+        return {"overrides": ""}
+    tags = {"overrides": " ".join(hc.overrides.task)}
+    if str(hc.mode) == "RunMode.MULTIRUN":
+        tags["sweep_id"] = Path(hc.sweep.dir).name
+        tags["sweep_dir"] = str(Path(hc.sweep.dir).resolve())
+        tags["job_num"] = str(hc.job.num)
+    return tags
+
+
+# ---------------------------------------------------------------------------------- train
+def train(cfg: Config, out_dir: Path | None = None) -> dict[str, Any]:
+    """One run of Algorithm 1 (or 2 with init=demo), tracked in MLflow. Returns the summary."""
+    from dpnlab import console
+    from dpnlab.loop import CHECKPOINT, Run
+    from dpnlab.tracking import Tracker, git_commit, runs_root
+
+    out_dir = out_dir or _output_dir()
+    t_start = time.time()
+    run = Run(cfg, runs_root())                       # env, demos, agent: may raise ConfigError/DemoError
+    tracker = Tracker(cfg.tracking.uri, cfg.tracking.experiment or cfg.task.experiment, cfg.tracking.artifacts)
+    name = f"{cfg.algo.name}-eta{cfg.eta:g}-s{cfg.seed}"
+    tags = {"mlflow.source.git.commit": git_commit(), "git_commit": git_commit(), "algo": cfg.algo.name,
+            "task": cfg.task.name, "init": cfg.init.name, "status": "running", **_hydra_tags()}
+    run_id = tracker.start(name, to_flat_params(cfg), tags)
+    status = "FAILED"
+    try:
+        run.initialise()
+        if not math.isnan(run.init_loss):
+            tracker.log_metrics({"init/loss": run.init_loss}, step=0)
+        title = f"{cfg.task.name} {cfg.algo.name} η={cfg.eta:g} seed={cfg.seed}"
+        with console.RunProgress(cfg.iterations, cfg.learn.episodes, title) as progress:
+            for i in range(run.state.iteration, cfg.iterations):
+                metrics = run.iteration(progress)
+                tracker.log_metrics(metrics, step=run.state.samples)
+                run.save_checkpoint(out_dir / CHECKPOINT, run_id)
+                progress.iteration(i, run.state.samples, metrics)
+        _log_artifacts(tracker, run, out_dir)
+        status = "FINISHED"
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    finally:
+        tracker.set_tags({"status": status.lower()})
+        tracker.finish(status)
+    last = run.state.history[-1]
+    summary = {"status": status.lower(), "algo": cfg.algo.name, "task": cfg.task.name, "eta": cfg.eta,
+               "seed": cfg.seed, "samples": run.state.samples, "train/avg_reward": last["train/avg_reward"],
+               "eval/avg_reward": last["eval/avg_reward"], "best eval": run.state.best_eval,
+               "minutes": (time.time() - t_start) / 60, "run_id": run_id, "tracking_uri": tracker.uri,
+               "experiment": tracker.experiment_name, "out_dir": str(out_dir)}
+    (out_dir / SUMMARY).write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _log_artifacts(tracker, run, out_dir: Path) -> None:
+    from dpnlab.loop import CHECKPOINT
+    hydra_dir = out_dir / ".hydra"
+    if hydra_dir.is_dir():
+        tracker.log_artifact(hydra_dir, ".hydra")
+    if run.cfg.tracking.checkpoint and (out_dir / CHECKPOINT).is_file():
+        tracker.log_artifact(out_dir / CHECKPOINT, "checkpoints")
+    try:
+        frames = run.greedy_frames()
+        strip = out_dir / "rollout.png"
+        save_strip(frames, strip, f"greedy episode — {run.cfg.task.name} {run.cfg.algo.name}")
+        tracker.log_artifact(strip, "figures")
+    except Exception as err:  # a figure must never fail a finished run
+        log.warning("rollout strip not saved: %s", err)
+
+
+def save_strip(frames, path: Path, title: str) -> Path:
+    """Frames side by side with their step numbers (like the paper's Figs. 8 and 10)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    n = len(frames)
+    fig, axes = plt.subplots(1, n, figsize=(1.6 * n, 1.9), squeeze=False)
+    for k, (ax, f) in enumerate(zip(axes[0], frames)):
+        ax.imshow(f.squeeze(), cmap="gray" if f.ndim == 2 or f.shape[-1] == 1 else None)
+        ax.set_title(f"{k}", fontsize=8)
+        ax.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+def _train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
+    global _job_started
+    _job_started = True
+    multirun = _hydra_tags().get("sweep_id") is not None
+    try:
+        cfg = validate(dcfg)
+        summary = train(cfg)
+    except (ConfigError, DemoError) as err:
+        if not multirun:
+            _fail(str(err))
+        summary = {"status": "invalid", "error": str(err)}
+    except Exception as err:
+        if not multirun:
+            raise
+        log.exception("job failed")
+        summary = {"status": "failed", "error": f"{type(err).__name__}: {err}".splitlines()[0]}
+    if not multirun:
+        from dpnlab import console
+        console.print_run_summary(summary)
+        console.console.print(f"MLflow run {summary['run_id']} in experiment '{summary['experiment']}' "
+                              f"at {summary['tracking_uri']}\n  open the UI: dpnlab ui   (or: mlflow ui "
+                              f"--backend-store-uri {summary['tracking_uri']} --workers 1)")
+    else:
+        out = _output_dir()
+        out.mkdir(parents=True, exist_ok=True)
+        if not (out / SUMMARY).exists():
+            summary = {**OmegaConf.to_container(dcfg, resolve=False).get("algo", {}), **summary}
+            (out / SUMMARY).write_text(json.dumps(summary, indent=1, default=str))
+    return summary
+
+
+class SweepSummary(Callback):
+    """Hydra callback: at the end of a multirun, a table of the jobs' statuses and results.
+
+    Each job writes ``summary.json`` to its own output dir, whatever launcher ran it (basic,
+    joblib, submitit), so the table is read from disk, not from the launcher's return values.
+    """
+
+    failed = 0
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        from dpnlab import console
+        sweep_dir = Path(config.hydra.sweep.dir)
+        rows = []
+        for f in sorted(sweep_dir.glob(f"*/{SUMMARY}"), key=lambda p: p.parent.name):
+            try:
+                s = json.loads(f.read_text())
+            except (OSError, json.JSONDecodeError):
+                s = {"status": "unreadable"}
+            rows.append({"job": f.parent.name, **s})
+        console.print_sweep_summary(rows)
+        SweepSummary.failed = sum(r.get("status") != "finished" for r in rows)
+        console.console.print(f"sweep dir: {sweep_dir}")
+
+
+# ---------------------------------------------------------------------------------- demo
+def _demo_entry(dcfg: DictConfig) -> None:
+    global _job_started
+    _job_started = True
+    from rich.progress import track  # noqa: F401
+
+    from dpnlab import demos
+    from dpnlab.loop import make_env
+    from dpnlab.tracking import runs_root
+    try:
+        cfg = validate(dcfg)
+        env = make_env(cfg, render_mode="rgb_array" if cfg.demo.mode == "human" else None)
+    except ConfigError as err:
+        _fail(str(err))
+    meta = demos.env_meta(env, cfg.task.env_id, cfg.task.kwargs)
+    n = cfg.learn.demo_samples
+    out = Path(cfg.demo.out) if cfg.demo.out else runs_root() / "demos" / f"{cfg.task.name}-{cfg.demo.mode}-L{n}.npz"
+    chooser = demos.scripted_chooser if cfg.demo.mode == "scripted" else demos.human_chooser
+    batch = demos.record(env, n, cfg.learn.steps, cfg.seed, chooser)
+    demos.save(out, batch, meta)
+    print(f"{len(batch)} transitions, mean reward/step {float(batch.rewards.mean()):+.4f} -> {out}\n"
+          f"  use them: dpnlab train task={cfg.task.name} init=demo init.demo_file={out}")
+
+
+# ---------------------------------------------------------------------------------- ui
+def ui(argv: list[str]) -> int:
+    """The MLflow UI on 127.0.0.1 against the dpnlab store: one worker, job execution off
+    (the defaults start 4 workers and a job runner: ≈3 GB on a laptop)."""
+    import argparse
+    import subprocess
+
+    from dpnlab.tracking import default_uri, runs_root
+    p = argparse.ArgumentParser(prog="dpnlab ui")
+    p.add_argument("--port", type=int, default=5000)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--uri", default=None, help="backend store (default: the embedded sqlite store)")
+    a = p.parse_args(argv)
+    uri = a.uri or default_uri()
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", a.host,
+           "--port", str(a.port), "--workers", "1", "--default-artifact-root", (runs_root() / "artifacts").as_uri()]
+    print(f"MLflow UI on http://{a.host}:{a.port}  (store {uri})", flush=True)
+    try:
+        return subprocess.call(cmd, env=env)
+    except KeyboardInterrupt:
+        return 0
+
+
+# ---------------------------------------------------------------------------------- dispatch
+_CONF = "pkg://conf"
+train_app = hydra.main(version_base=None, config_path=_CONF, config_name="config")(_train_entry)
+demo_app = hydra.main(version_base=None, config_path=_CONF, config_name="config")(_demo_entry)
+
+
+def _run_hydra(app, argv: list[str], job_name: str) -> int:
+    global _job_started
+    _job_started = False
+    sys.argv = [f"dpnlab {job_name}", *argv, f"hydra.job.name={job_name}"]
+    try:
+        app()
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 1
+        # Hydra exits 1 for errors in the overrides/composition (unknown group option, bad
+        # syntax, unknown key): those are input errors too, so they get code 2.
+        return 2 if code == 1 and not _job_started else code
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(USAGE)
+        return 0 if argv else 2
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "train":
+        return _run_hydra(train_app, rest, "train")
+    if cmd == "sweep":
+        SweepSummary.failed = 0
+        code = _run_hydra(train_app, ["--multirun", *rest], "sweep")
+        return code or (1 if SweepSummary.failed else 0)
+    if cmd == "demo":
+        return _run_hydra(demo_app, rest, "demo")
+    if cmd == "ui":
+        return ui(rest)
+    print(f"dpnlab: error: unknown command {cmd!r}\n\n{USAGE}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

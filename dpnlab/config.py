@@ -1,0 +1,208 @@
+"""Typed view of the composed Hydra config, and its validation.
+
+Hydra composes ``conf/``; :func:`validate` checks the result against these dataclasses
+(unknown keys, wrong types) and against the values that cannot work (η ≤ 0, E < minibatch,
+negative counts, ...) *before any work starts*, so that a bad run never creates an MLflow
+run or a checkpoint. Every problem becomes one :class:`ConfigError` line naming the key.
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+TASK_META_KEYS = ("name", "env_id", "experiment")
+
+
+class ConfigError(ValueError):
+    """A user-facing, one-line configuration problem (the CLI exits with code 2)."""
+
+
+@dataclass
+class LearnConfig:
+    episodes: int = 5
+    steps: int = 30
+    memory: int = 450
+    target_updates: int = 2
+    epochs: int = 80
+    demo_samples: int = 300
+    init_updates: int = 20
+    batch_size: int = 32
+    gamma: float = 0.99
+    lr: float = 1e-4
+    optimizer: str = "adam"
+    loss_threshold: float = 0.0
+    update_every: str = "episode"
+    eval_episodes: int = 1
+
+
+@dataclass
+class AlgoConfig:
+    name: str = "ddpn"
+    family: str = "dpn"
+    dueling: bool = False
+    operator: str = "lse"
+    loss: str = "mse"
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.05
+    epsilon_fraction: float = 0.5
+    target_every: int = 150
+    replay: int = 100000
+
+
+@dataclass
+class TaskConfig:
+    name: str = "reacher"
+    env_id: str = "dpnlab/Reacher-v0"
+    experiment: str = "reacher"
+    kwargs: dict = field(default_factory=dict)  # the yaml's other task keys, passed to the env
+
+
+@dataclass
+class InitConfig:
+    name: str = "none"
+    demo_file: Optional[str] = None
+
+
+@dataclass
+class TrackingConfig:
+    uri: Optional[str] = None
+    experiment: Optional[str] = None
+    artifacts: Optional[str] = None
+    checkpoint: bool = True
+
+
+@dataclass
+class DemoConfig:
+    """Options of ``dpnlab demo`` (ignored by train)."""
+    mode: str = "scripted"        # scripted | human
+    out: Optional[str] = None     # default runs/demos/<task>-<L>.npz
+
+
+@dataclass
+class Config:
+    seed: int = 0
+    eta: float = 1.0
+    iterations: int = 16
+    device: str = "auto"
+    threads: int = 2
+    resume: Optional[str] = None
+    learn: LearnConfig = field(default_factory=LearnConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    init: InitConfig = field(default_factory=InitConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    demo: DemoConfig = field(default_factory=DemoConfig)
+
+    @property
+    def total_steps(self) -> int:
+        """The run's sample budget I·M·T (demonstrations not counted)."""
+        return self.iterations * self.learn.episodes * self.learn.steps
+
+
+def _omegaconf_line(err: OmegaConfBaseException) -> str:
+    key = getattr(err, "full_key", None) or "config"
+    msg = str(getattr(err, "msg", err)).splitlines()[0]
+    return f"{key}: {msg}"
+
+
+def _check(cond: bool, key: str, msg: str, value: Any) -> None:
+    if not cond:
+        raise ConfigError(f"{key}: {msg}, got {value!r}")
+
+
+def validate(cfg: DictConfig | dict) -> Config:
+    """Composed config → :class:`Config`, or :class:`ConfigError` with one line naming the key."""
+    raw = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    raw.pop("hydra", None)
+    task = dict(raw.get("task") or {})
+    raw["task"] = {k: task.pop(k) for k in TASK_META_KEYS if k in task} | {"kwargs": task}
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(Config), raw)
+        c: Config = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as err:
+        raise ConfigError(_omegaconf_line(err)) from None
+
+    L = c.learn
+    _check(c.eta > 0, "eta", "must be > 0", c.eta)
+    _check(c.iterations >= 1, "iterations", "must be >= 1", c.iterations)
+    _check(c.threads >= 1, "threads", "must be >= 1", c.threads)
+    for key in ("episodes", "steps", "memory", "target_updates", "epochs", "batch_size", "eval_episodes"):
+        _check(getattr(L, key) >= 1, f"learn.{key}", "must be >= 1", getattr(L, key))
+    for key in ("demo_samples", "init_updates"):
+        _check(getattr(L, key) >= 0, f"learn.{key}", "must be >= 0", getattr(L, key))
+    _check(L.memory >= L.batch_size, "learn.memory",
+           f"must be at least one minibatch (learn.batch_size={L.batch_size})", L.memory)
+    _check(0.0 <= L.gamma < 1.0, "learn.gamma", "must be in [0, 1)", L.gamma)
+    _check(L.lr > 0, "learn.lr", "must be > 0", L.lr)
+    _check(L.loss_threshold >= 0, "learn.loss_threshold", "must be >= 0 (0 = off)", L.loss_threshold)
+    _check(L.optimizer in ("adam", "rmsprop"), "learn.optimizer", "must be adam or rmsprop", L.optimizer)
+    _check(L.update_every in ("step", "episode", "iteration"), "learn.update_every",
+           "must be step, episode or iteration", L.update_every)
+    A = c.algo
+    _check(A.operator in ("lse", "boltzmann"), "algo.operator", "must be lse or boltzmann", A.operator)
+    _check(A.loss in ("mse", "huber"), "algo.loss", "must be mse or huber", A.loss)
+    _check(0.0 <= A.epsilon_end <= A.epsilon_start <= 1.0, "algo.epsilon_start",
+           "need 0 <= algo.epsilon_end <= algo.epsilon_start <= 1", (A.epsilon_start, A.epsilon_end))
+    _check(A.epsilon_fraction > 0, "algo.epsilon_fraction", "must be > 0", A.epsilon_fraction)
+    _check(A.target_every >= 1, "algo.target_every", "must be >= 1", A.target_every)
+    _check(A.replay >= L.batch_size, "algo.replay", "must be at least one minibatch", A.replay)
+    if L.update_every == "step":
+        _check(A.family in ("dqn",), "learn.update_every",
+               f"'step' is the DQN schedule; algo={A.name} learns per episode or iteration", L.update_every)
+    _check(c.init.name in ("none", "demo"), "init", "must be none or demo", c.init.name)
+    if c.init.name == "demo":
+        _check(L.demo_samples >= 1, "learn.demo_samples", "must be >= 1 with init=demo", L.demo_samples)
+    if A.family == "supervised":
+        _check(c.init.name == "demo", "init", "algo=supervised learns from demonstrations: use init=demo",
+               c.init.name)
+    _check(c.demo.mode in ("scripted", "human"), "demo.mode", "must be scripted or human", c.demo.mode)
+    _check(c.device == "auto" or c.device.split(":")[0] in ("cpu", "cuda", "mps"), "device",
+           "must be auto, cpu, cuda, cuda:N or mps", c.device)
+    check_task_kwargs(c.task)
+    return c
+
+
+def check_task_kwargs(task: TaskConfig) -> None:
+    """Unknown task keys are caught against the env constructor's signature (no env is built)."""
+    import gymnasium as gym
+
+    import tasks  # noqa: F401  (registers the ids)
+
+    try:
+        spec = gym.spec(task.env_id)
+    except gym.error.Error:
+        raise ConfigError(f"task.env_id: unknown gymnasium id {task.env_id!r}") from None
+    entry = spec.entry_point
+    if isinstance(entry, str):
+        module, _, attr = entry.partition(":")
+        entry = getattr(__import__(module, fromlist=[attr]), attr)
+    params = inspect.signature(entry.__init__).parameters
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return
+    known = [n for n in params if n not in ("self", "render_mode")]
+    for key in task.kwargs:
+        if key not in known:
+            raise ConfigError(f"task.{key}: not a parameter of {task.env_id} (known: {', '.join(known)})")
+
+
+def to_flat_params(cfg: Config) -> dict[str, str]:
+    """The resolved config flattened to MLflow params ``a.b.c -> str``."""
+    out: dict[str, str] = {}
+
+    def walk(prefix: str, node: Any) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+        else:
+            out[prefix] = str(node)
+
+    d = OmegaConf.to_container(OmegaConf.structured(cfg))
+    task = d["task"]
+    d["task"] = {k: task[k] for k in TASK_META_KEYS} | task["kwargs"]
+    walk("", d)
+    return out

@@ -1,0 +1,232 @@
+"""Algorithms 1 and 2 of the paper: iterations → episodes → steps → updates.
+
+The run's whole state sits at iteration boundaries (agent: nets, target, optimiser, RNGs,
+counters; local memory D; the loop's counters; the MLflow run id) and is checkpointed there,
+so a run can be resumed exactly. Episodes are reset with seeds derived from (seed, episode
+number): no env RNG state has to be carried across a checkpoint.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import tasks  # noqa: F401  (registers the gymnasium ids)
+from dpnlab import demos
+from dpnlab.agents import agent_class
+from dpnlab.config import Config, ConfigError
+from dpnlab.memory import Memory
+from dpnlab.metrics import iteration_metrics
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT = "checkpoint.pt"
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda")
+        if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available():
+            return torch.device("mps")
+        return torch.device("cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device: {name!r} requested but CUDA is not available (use device=auto or cpu)")
+    return dev
+
+
+def make_env(cfg: Config, render_mode: str | None = None) -> gym.Env:
+    """The task's env, truncated after T steps; bad task parameters become ConfigError lines."""
+    try:
+        return gym.make(cfg.task.env_id, max_episode_steps=cfg.learn.steps, render_mode=render_mode,
+                        disable_env_checker=True, **cfg.task.kwargs)
+    except (ValueError, TypeError) as err:
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ConfigError(msg if msg.startswith("task.") else f"task.{msg}") from None
+
+
+def episode_seed(seed: int, stream: int, episode: int) -> int:
+    return int(np.random.SeedSequence([seed, stream, episode]).generate_state(1)[0])
+
+
+def demonstrations(cfg: Config, env: gym.Env, root: Path):
+    """Algorithm 2's L demonstration transitions: a validated file, or the cached scripted demonstrator."""
+    meta = demos.env_meta(env, cfg.task.env_id, cfg.task.kwargs)
+    if cfg.init.demo_file:
+        batch = demos.load(cfg.init.demo_file, meta)
+        if len(batch) < cfg.learn.demo_samples:
+            log.warning("demo file %s holds %d transitions < learn.demo_samples=%d: using all of them",
+                        cfg.init.demo_file, len(batch), cfg.learn.demo_samples)
+        return batch.index(torch.arange(min(len(batch), cfg.learn.demo_samples)))
+    path = demos.cache_path(root, meta, cfg.learn.demo_samples, cfg.learn.steps, cfg.seed)
+    if path.is_file():
+        return demos.load(path, meta)
+    batch = demos.record(env, cfg.learn.demo_samples, cfg.learn.steps, cfg.seed)
+    demos.save(path, batch, meta)
+    return batch
+
+
+@dataclass
+class LoopState:
+    """The loop's own counters (the rest of the state is the agent's and the memory's)."""
+    iteration: int = 0          # completed iterations
+    samples: int = 0            # env transitions collected by the learner (demos not counted)
+    episodes: int = 0           # training episodes started
+    best_eval: float = -math.inf
+    history: list = field(default_factory=list)   # per-iteration metric dicts (for the summary)
+
+
+class Run:
+    """One training run: env, agent, memory and loop state, advanced one iteration at a time."""
+
+    def __init__(self, cfg: Config, root: Path):
+        self.cfg, self.root = cfg, root
+        torch.set_num_threads(cfg.threads)
+        self.device = resolve_device(cfg.device)
+        self.env = make_env(cfg)
+        obs_shape = tuple(self.env.observation_space.shape)
+        self.n_actions = int(self.env.action_space.n)
+        self.demo_batch = demonstrations(cfg, self.env, root) if cfg.init.name == "demo" else None
+        Agent = agent_class(cfg.algo.family)
+        self.agent = Agent(cfg, obs_shape, self.n_actions, self.device, cfg.total_steps)
+        dqn_schedule = cfg.learn.update_every == "step"
+        capacity = min(cfg.algo.replay, cfg.total_steps + cfg.learn.demo_samples) if dqn_schedule else cfg.learn.memory
+        self.memory = Memory(max(capacity, cfg.learn.batch_size), obs_shape)
+        self.state = LoopState()
+        self.init_loss = math.nan
+
+    # ------------------------------------------------------------------ Algorithm 2
+    def initialise(self) -> None:
+        """Load the L demonstrations into D and run UpdatePNetwork(θ, θ⁻, D, K)."""
+        if self.demo_batch is None:
+            return
+        self.memory.extend(self.demo_batch)
+        if self.cfg.learn.init_updates > 0:
+            self.init_loss = self.agent.initialise(self.memory, self.cfg.learn.init_updates)
+
+    # ------------------------------------------------------------------ Algorithm 1
+    def run_episode(self, seed: int, greedy: bool, learn: bool, timers: dict, on_step=None) -> float:
+        cfg, env, agent = self.cfg, self.env, self.agent
+        t0 = time.perf_counter()
+        obs, _ = env.reset(seed=seed)
+        timers["env"] += time.perf_counter() - t0
+        total, n = 0.0, 0
+        for _ in range(cfg.learn.steps):
+            a = agent.act(obs, greedy=greedy)
+            t0 = time.perf_counter()
+            nobs, r, term, trunc, info = env.step(a)
+            timers["env"] += time.perf_counter() - t0
+            total, n = total + float(r), n + 1
+            if learn:
+                self.memory.add(obs, a, r, nobs, term)
+                agent.observe()
+                self.state.samples += 1
+                if cfg.learn.update_every == "step":
+                    t0 = time.perf_counter()
+                    loss = agent.learn_step(self.memory)
+                    timers["update"] += time.perf_counter() - t0
+                    if loss is not None:
+                        timers["losses"].append(loss)
+            if on_step:
+                on_step(nobs)
+            if info.get("unstable"):
+                log.warning("simulation went unstable (episode truncated): %s", info.get("unstable_reason", ""))
+                timers["unstable"] += 1
+            obs = nobs
+            if term or trunc:
+                break
+        return total / max(n, 1)
+
+    def iteration(self, progress=None) -> dict[str, float]:
+        """One iteration: M episodes (updating per episode/step/iteration), one greedy eval, metrics."""
+        cfg, st = self.cfg, self.state
+        before = copy.deepcopy(self.agent.net)
+        timers = {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0}
+        rewards = []
+        for m in range(cfg.learn.episodes):
+            rewards.append(self.run_episode(episode_seed(cfg.seed, 0, st.episodes), False, True, timers))
+            st.episodes += 1
+            if cfg.learn.update_every == "episode":
+                t0 = time.perf_counter()
+                timers["losses"].append(self.agent.update(self.memory, cfg.learn.target_updates))
+                timers["update"] += time.perf_counter() - t0
+            if progress:
+                progress.episode(m, rewards[-1])
+        if cfg.learn.update_every == "iteration":
+            t0 = time.perf_counter()
+            timers["losses"].append(self.agent.update(self.memory, cfg.learn.target_updates))
+            timers["update"] += time.perf_counter() - t0
+        eval_timers = {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0}
+        evals = [self.run_episode(episode_seed(cfg.seed, 1, st.iteration * cfg.learn.eval_episodes + k),
+                                  True, False, eval_timers) for k in range(cfg.learn.eval_episodes)]
+        losses = [x for x in timers["losses"] if x is not None and not math.isnan(x)]
+        metrics = {"train/avg_reward": float(np.mean(rewards)), "eval/avg_reward": float(np.mean(evals)),
+                   "loss": float(np.mean(losses)) if losses else math.nan,
+                   "time/env_s": timers["env"], "time/update_s": timers["update"],
+                   **iteration_metrics(self.agent, before, self.memory, cfg.learn.memory)}
+        if self.cfg.algo.family == "dqn":
+            metrics["epsilon"] = self.agent.epsilon()
+        if timers["unstable"] + eval_timers["unstable"]:
+            metrics["unstable_episodes"] = float(timers["unstable"] + eval_timers["unstable"])
+        st.iteration += 1
+        st.best_eval = max(st.best_eval, metrics["eval/avg_reward"])
+        st.history.append(metrics)
+        return metrics
+
+    def greedy_frames(self, max_frames: int = 12) -> list[np.ndarray]:
+        """Frames (render_mode rgb_array) of one greedy episode, for the rollout strip (Figs. 8, 10)."""
+        env = make_env(self.cfg, render_mode="rgb_array")
+        frames = []
+        try:
+            obs, _ = env.reset(seed=episode_seed(self.cfg.seed, 2, 0))
+            frames.append(env.render())
+            for _ in range(self.cfg.learn.steps):
+                obs, _, term, trunc, _ = env.step(self.agent.act(obs, greedy=True))
+                frames.append(env.render())
+                if term or trunc:
+                    break
+        finally:
+            env.close()
+        if len(frames) > max_frames:
+            keep = np.linspace(0, len(frames) - 1, max_frames).round().astype(int)
+            frames = [frames[i] for i in keep]
+        return frames
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self, run_id: str | None) -> dict:
+        return {"format": 1, "algo": self.cfg.algo.name, "env_id": self.cfg.task.env_id,
+                "n_actions": self.n_actions, "task": self.cfg.task.kwargs, "run_id": run_id,
+                "agent": self.agent.state_dict(), "memory": self.memory.state_dict(),
+                "loop": self.state.__dict__.copy(), "init_loss": self.init_loss,
+                "torch_rng": torch.get_rng_state()}
+
+    def save_checkpoint(self, path: Path, run_id: str | None) -> Path:
+        """Atomic: written to a temp file in the same folder, then renamed over the old one."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".pt.tmp")
+        os.close(fd)
+        try:
+            torch.save(self.state_dict(run_id), tmp)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    def load_checkpoint(self, state: dict) -> None:
+        self.agent.load_state_dict(state["agent"])
+        self.memory.load_state_dict(state["memory"])
+        self.state = LoopState(**state["loop"])
+        self.init_loss = state["init_loss"]
+        torch.set_rng_state(state["torch_rng"])

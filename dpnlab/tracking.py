@@ -1,0 +1,131 @@
+"""MLflow tracking: one run per job, params once, metrics batched per iteration.
+
+We talk to MLflow through :class:`mlflow.tracking.MlflowClient` (no global active-run state,
+so several runs in one process — tests, the basic launcher — cannot leak into each other).
+The default store is embedded sqlite under ``<cwd>/runs/`` with an *absolute* URI: MLflow 3
+would otherwise pick ``./mlruns`` depending on the working directory.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import subprocess
+import time
+from pathlib import Path
+from typing import Callable, TypeVar
+
+from mlflow.entities import Metric, RunStatus
+from mlflow.tracking import MlflowClient
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+RETRY_SECONDS = 120.0
+
+
+def runs_root() -> Path:
+    """``<cwd>/runs`` as an absolute path: the default home of the store, artifacts and demos."""
+    return (Path.cwd() / "runs").resolve()
+
+
+def default_uri() -> str:
+    return f"sqlite:///{runs_root() / 'mlflow.db'}"
+
+
+def _retry(fn: Callable[[], T], what: str) -> T:
+    """Retry on sqlite's "database is locked" with jittered exponential backoff.
+
+    Parallel jobs (joblib, submitit on one node) share one sqlite file; sqlite serialises
+    writers and MLflow surfaces a busy writer as an error instead of waiting.
+    """
+    delay, deadline = 0.05, time.monotonic() + RETRY_SECONDS
+    while True:
+        try:
+            return fn()
+        except Exception as err:  # MlflowException / sqlalchemy OperationalError
+            text = str(err).lower()
+            if ("locked" not in text and "busy" not in text) or time.monotonic() > deadline:
+                raise
+            log.debug("%s: database busy, retrying in %.2fs", what, delay)
+            time.sleep(delay * (1 + random.random()))
+            delay = min(delay * 2, 2.0)
+
+
+def git_commit(cwd: Path | None = None) -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class Tracker:
+    """One MLflow run. Create it only after the config, env and demos are known good."""
+
+    def __init__(self, uri: str | None, experiment: str, artifacts: str | None = None):
+        self.uri = uri or default_uri()
+        if self.uri.startswith("sqlite:///"):
+            Path(self.uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+        self.client = MlflowClient(tracking_uri=self.uri)
+        self.experiment_name = experiment
+        self.run_id: str | None = None
+        self._artifact_location = None
+        if self.uri.startswith("sqlite:"):
+            self._artifact_location = (Path(artifacts).resolve() if artifacts else runs_root() / "artifacts").as_uri()
+
+    def experiment_id(self) -> str:
+        def get_or_create() -> str:
+            exp = self.client.get_experiment_by_name(self.experiment_name)
+            if exp is not None:
+                return exp.experiment_id
+            try:
+                return self.client.create_experiment(self.experiment_name, artifact_location=self._artifact_location)
+            except Exception:  # created meanwhile by a parallel job
+                exp = self.client.get_experiment_by_name(self.experiment_name)
+                if exp is None:
+                    raise
+                return exp.experiment_id
+        return _retry(get_or_create, "experiment")
+
+    def start(self, run_name: str, params: dict[str, str], tags: dict[str, str]) -> str:
+        exp_id = self.experiment_id()
+        run = _retry(lambda: self.client.create_run(exp_id, run_name=run_name, tags=tags), "create_run")
+        self.run_id = run.info.run_id
+        from mlflow.entities import Param
+        items = [Param(k, v[:6000]) for k, v in params.items()]
+        for i in range(0, len(items), 100):
+            _retry(lambda chunk=items[i:i + 100]: self.client.log_batch(self.run_id, params=chunk), "params")
+        return self.run_id
+
+    def attach(self, run_id: str) -> None:
+        """Continue an existing run (resume): params are immutable and are not logged again."""
+        self.run_id = run_id
+        _retry(lambda: self.client.update_run(run_id, status="RUNNING"), "update_run")
+
+    def log_metrics(self, metrics: dict[str, float], step: int) -> None:
+        """All of an iteration's metrics in one request."""
+        ts = int(time.time() * 1000)
+        batch = [Metric(k, float(v), ts, step) for k, v in metrics.items()]
+        _retry(lambda: self.client.log_batch(self.run_id, metrics=batch), "metrics")
+
+    def set_tags(self, tags: dict[str, str]) -> None:
+        from mlflow.entities import RunTag
+        _retry(lambda: self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()]), "tags")
+
+    def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
+        if Path(path).is_dir():
+            _retry(lambda: self.client.log_artifacts(self.run_id, str(path), artifact_path), "artifacts")
+        else:
+            _retry(lambda: self.client.log_artifact(self.run_id, str(path), artifact_path), "artifact")
+
+    def artifact_uri(self) -> str:
+        return self.client.get_run(self.run_id).info.artifact_uri
+
+    def finish(self, status: str = "FINISHED") -> None:
+        if self.run_id is not None:
+            _retry(lambda: self.client.set_terminated(self.run_id, status=status), "terminate")
+
+    @staticmethod
+    def status_names() -> list[str]:
+        return [RunStatus.to_string(s) for s in RunStatus.all_status()]
