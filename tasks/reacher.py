@@ -258,6 +258,10 @@ class ReacherEnv(gym.Env):
         """End-effector position (x, y)."""
         return float(self._joints[-1, 0]), float(self._joints[-1, 1])
 
+    def world_to_pixel(self, xy) -> tuple[int, int]:
+        """World point (x, y) -> (row, col) of the observation pixel it is drawn at."""
+        return self._raster.pixel_index(xy)
+
     def _info(self) -> dict:
         x, y = self.ee
         return {"ee": (x, y), "distance": abs(x - TARGET_X) + abs(y - TARGET_Y)}
