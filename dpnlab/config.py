@@ -206,3 +206,17 @@ def to_flat_params(cfg: Config) -> dict[str, str]:
     d["task"] = {k: task[k] for k in TASK_META_KEYS} | task["kwargs"]
     walk("", d)
     return out
+
+
+def compose(overrides: list[str] | None = None) -> Config:
+    """Compose ``conf/`` with Hydra's Compose API and validate: for tests, benches, notebooks.
+
+    (No multirun, launchers or output dirs here: the CLI uses ``@hydra.main`` for those.)
+    """
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="conf", version_base=None):
+        return validate(hydra_compose("config", overrides=list(overrides or [])))

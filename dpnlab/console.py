@@ -55,25 +55,31 @@ class RunProgress:
 
 def _fmt(v) -> str:
     if isinstance(v, float):
-        return f"{v:+.4f}" if abs(v) < 1e4 else f"{v:.3g}"
+        return f"{v:.4g}"
     return str(v)
 
 
 def table(title: str, rows: Iterable[Mapping[str, object]], columns: list[str]) -> Table:
     t = Table(title=title, title_justify="left")
     for c in columns:
-        t.add_column(c, justify="right" if c not in ("status", "run", "job", "run_id", "error") else "left")
+        t.add_column(c.split("/")[0] if "/" in c else c, overflow="fold")
     for r in rows:
         t.add_row(*(_fmt(r.get(c, "")) for c in columns))
     return t
 
 
 def print_run_summary(summary: Mapping[str, object]) -> None:
-    cols = ["status", "algo", "task", "eta", "seed", "samples", "train/avg_reward", "eval/avg_reward",
-            "best eval", "minutes"]
-    console.print(table("run summary", [summary], cols))
+    """One run: a key/value table (fits any terminal width)."""
+    t = Table(title="run summary", title_justify="left", show_header=False)
+    t.add_column("key", style="bold")
+    t.add_column("value", overflow="fold")
+    for k in ("status", "task", "algo", "eta", "seed", "samples", "train/avg_reward", "eval/avg_reward",
+              "best eval", "minutes", "error"):
+        if k in summary:
+            t.add_row(k, _fmt(summary[k]))
+    console.print(t)
 
 
 def print_sweep_summary(rows: list[Mapping[str, object]]) -> None:
-    cols = ["job", "status", "algo", "eta", "seed", "samples", "train/avg_reward", "eval/avg_reward", "error"]
+    cols = ["job", "status", "eta", "seed", "train/avg_reward", "eval/avg_reward", "error"]
     console.print(table(f"sweep summary ({len(rows)} jobs)", rows, cols))

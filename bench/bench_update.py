@@ -1,0 +1,74 @@
+"""UpdatePNetwork cost: signals once per target update vs once per minibatch, side by side.
+
+θ⁻ is fixed within a sub-problem of Algorithm 1, so the teaching signals for all of D can be
+computed once per target update instead of per minibatch (two target forward passes per
+minibatch for DPN). Both forms run here in one process on the same data and seed, and the
+ratio is printed. Also: ms per gradient step (Nature CNN, batch 32) and seconds per DPN
+iteration at Table 1's values (M=5, T=30, E=450, N=2, U=80), the latter measured on one
+episode's update at a full memory and multiplied out.
+
+Run: ``python bench/bench_update.py [--threads 2] [--epochs 5]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from dpnlab.agents import agent_class
+from dpnlab.config import compose
+from dpnlab.memory import Memory
+
+
+def make_cfg(algo: str, **learn):
+    return compose([f"algo={algo}", "task=reacher", "task.experiment=bench",
+                    *(f"learn.{k}={v}" for k, v in learn.items())])
+
+
+def filled_memory(n: int, shape=(84, 84, 1), n_actions=25, seed=0) -> Memory:
+    rng = np.random.default_rng(seed)
+    m = Memory(n, shape)
+    for _ in range(n):
+        m.add(rng.integers(0, 256, shape, dtype=np.uint8), int(rng.integers(n_actions)), float(rng.normal()),
+              rng.integers(0, 256, shape, dtype=np.uint8), False)
+    return m
+
+
+def timed_update(algo: str, memory: Memory, epochs: int, precompute: bool) -> tuple[float, int]:
+    cfg = make_cfg(algo, epochs=epochs, target_updates=2)
+    agent = agent_class(cfg.algo.family)(cfg, (84, 84, 1), 25, torch.device("cpu"), 2400)
+    t0 = time.perf_counter()
+    agent.update(memory, cfg.learn.target_updates, precompute=precompute)
+    return time.perf_counter() - t0, agent.grad_steps
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=5, help="U for the timed updates (Table 1 uses 80)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    memory = filled_memory(450)
+    print(f"torch {torch.__version__}, {args.threads} threads, |D|=450, batch 32, N=2, U={args.epochs}")
+    rows = []
+    for algo in ("dpn", "ddpn"):
+        timed_update(algo, memory, 1, True)  # warm-up
+        t_pre, steps = timed_update(algo, memory, args.epochs, precompute=True)
+        t_mb, _ = timed_update(algo, memory, args.epochs, precompute=False)
+        rows.append((algo, t_pre, t_mb, steps))
+    print(f"{'algo':6} {'once per θ⁻ (s)':>16} {'per minibatch (s)':>18} {'speedup':>8} {'ms/grad step':>13}")
+    for algo, t_pre, t_mb, steps in rows:
+        print(f"{algo:6} {t_pre:16.2f} {t_mb:18.2f} {t_mb / t_pre:7.2f}x {1000 * t_pre / steps:13.1f}")
+    # Seconds per DPN iteration at Table 1: M episodes, each one UpdatePNetwork(N=2, U=80) over
+    # D (growing to E=450); estimate with the full-memory cost, an upper bound.
+    algo, t_pre, _, steps = rows[1]
+    per_epoch = t_pre / (2 * args.epochs)
+    print(f"ddpn iteration at Table 1 (M=5, N=2, U=80, |D|=450): ≈ {5 * 2 * 80 * per_epoch:.0f} s "
+          f"(upper bound: full D every episode; env time is negligible for the reacher)")
+
+
+if __name__ == "__main__":
+    main()
