@@ -258,7 +258,9 @@ demo_app = hydra.main(version_base=None, config_path=_CONF, config_name="config"
 def _run_hydra(app, argv: list[str], job_name: str) -> int:
     global _job_started
     _job_started = False
-    sys.argv = [f"dpnlab {job_name}", *argv, f"hydra.job.name={job_name}"]
+    flags = [a for a in argv if a in ("--multirun", "-m")]
+    rest = [a for a in argv if a not in ("--multirun", "-m")]
+    sys.argv = [f"dpnlab {job_name}", *flags, f"hydra.job.name={job_name}", *rest]
     try:
         app()
     except SystemExit as e:
@@ -266,6 +268,11 @@ def _run_hydra(app, argv: list[str], job_name: str) -> int:
         # Hydra exits 1 for errors in the overrides/composition (unknown group option, bad
         # syntax, unknown key): those are input errors too, so they get code 2.
         return 2 if code == 1 and not _job_started else code
+    except ValueError as err:  # Hydra's own argument checks (e.g. --cfg with --multirun)
+        if _job_started:
+            raise
+        print(f"dpnlab: error: {err}", file=sys.stderr)
+        return 2
     return 0
 
 
