@@ -1,0 +1,119 @@
+"""Flipping a two-toned handkerchief (paper §6.1, Table 2).
+
+A square cloth lies flat on the table, green side up; the other face is red. The reward is
+the share of red pixels in the whole 84x84 top-camera image (0 at the start; a fully flipped
+0.3 m cloth under the default 0.7 m camera view gives ~0.19).
+
+Actions (``Discrete(36)``): ``a = p * 6 + d``.
+
+* ``p`` in [0, 6): pick point ``p = row * 3 + col`` of a 2x3 grid laid over the cloth's
+  current bounding box in the image (computed from the projected vertices), inset by
+  ``pick_inset`` of the box on every side; row 0 is the top of the image (world +y),
+  col 0 the left (world -x).
+* ``d`` in [0, 6): drop point ``d = row * 3 + col`` of a fixed 2x3 grid of table points at
+  image coordinates ``u = 0.5 + drop_extent * (col - 1)``, ``v = 0.5 + drop_extent * (2 * row - 1)``.
+
+The gripper grasps the top-layer vertex nearest the pick point, lifts it, carries it over
+the drop point, lowers and releases it (:mod:`tasks.cloth.primitive`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .base import ClothEnv, check_float, check_int
+from .markers import fraction
+from .scene import SceneSpec, handkerchief_scene
+
+
+class HandkerchiefEnv(ClothEnv):
+    """``dpnlab/Handkerchief-v0``. Constructor keywords (all optional) are the task's
+    parameters; see :class:`tasks.cloth.base.ClothEnv` for the shared ones."""
+
+    n_pick = 6
+    n_drop = 6
+    label_names = ["table", "green", "red"]
+
+    def __init__(
+        self,
+        *,
+        cloth_size: float = 0.3,
+        vertex_count: int = 11,
+        mass: float = 0.03,
+        view_size: float = 0.7,
+        pick_inset: float = 0.1,
+        drop_extent: float = 0.2,
+        demo_noise: float = 0.3,
+        **kwargs,
+    ):
+        self.cloth_size = check_float(cloth_size, "cloth_size", 0.02, 2.0)
+        self.vertex_count = check_int(vertex_count, "vertex_count", 3, 41)
+        self.mass = check_float(mass, "mass", 0.0, lo_open=True)
+        self.view_size = check_float(view_size, "view_size", 0.05, 5.0)
+        self.pick_inset = check_float(pick_inset, "pick_inset", 0.0, 0.49)
+        self.drop_extent = check_float(drop_extent, "drop_extent", 0.0, 0.5)
+        self.demo_noise = check_float(demo_noise, "demo_noise", 0.0, 1.0)
+        super().__init__(**kwargs)
+
+    def _build_scene(self, physics: dict) -> SceneSpec:
+        return handkerchief_scene(
+            cloth_size=self.cloth_size,
+            vertex_count=self.vertex_count,
+            mass=self.mass,
+            view_size=self.view_size,
+            **physics,
+        )
+
+    # ------------------------------------------------------------------ action grids
+    def pick_points(self) -> np.ndarray:
+        uv = self.vertex_uv()
+        (u0, v0), (u1, v1) = uv.min(axis=0), uv.max(axis=0)
+        k = self.pick_inset
+        pts = []
+        for row in range(2):
+            for col in range(3):
+                pts.append((u0 + (u1 - u0) * (k + (1 - 2 * k) * col / 2),
+                            v0 + (v1 - v0) * (k + (1 - 2 * k) * row)))
+        return np.asarray(pts)
+
+    def drop_points(self) -> np.ndarray:
+        e = self.drop_extent
+        return np.asarray([(0.5 + e * (col - 1), 0.5 + e * (2 * row - 1))
+                           for row in range(2) for col in range(3)])
+
+    _ROW = ("top", "bottom")
+    _COL = ("left", "middle", "right")
+
+    def _pick_name(self, p: int) -> str:
+        return f"{self._ROW[p // 3]} {self._COL[p % 3]} of the cloth"
+
+    def _drop_name(self, d: int) -> str:
+        return f"{self._ROW[d // 3]} {self._COL[d % 3]} of the table"
+
+    # ------------------------------------------------------------------ reward
+    def _reward_terms(self, labels: np.ndarray) -> tuple[float, dict]:
+        red = fraction(labels, self.label_names.index("red"))
+        green = fraction(labels, self.label_names.index("green"))
+        return red, {"red_fraction": red, "green_fraction": green}
+
+    # ------------------------------------------------------------------ demonstrator
+    def demo_action(self, rng: np.random.Generator) -> int:
+        """Noisy heuristic: with probability ``demo_noise`` a random action; otherwise pick
+        a pick point that lies on green (a part not yet flipped; any point if none) and drop
+        it at the table point farthest across the cloth's centre, which folds that part over.
+        It flips a good share of the cloth in a few steps but often undoes earlier folds."""
+        n = self.action_space.n
+        if rng.random() < self.demo_noise or self._labels is None:
+            return int(rng.integers(n))
+        labels = self._labels
+        size = labels.shape[0]
+        picks = self.pick_points()
+        green = self.label_names.index("green")
+        idx = np.clip((picks * size).astype(int), 0, size - 1)
+        on_green = [p for p in range(self.n_pick) if labels[idx[p, 1], idx[p, 0]] == green]
+        p = int(rng.choice(on_green)) if on_green else int(rng.integers(self.n_pick))
+        centre = self.vertex_uv().mean(axis=0)
+        across = centre - picks[p]
+        score = (self.drop_points() - picks[p]) @ across
+        d = int(np.argmax(score))
+        return self.action_index(p, d)

@@ -1,0 +1,190 @@
+"""Folding a t-shirt (paper §6.2, Table 3, Algorithm 3).
+
+A T-shaped cloth (body and two sleeves, one sheet) lies flat on the table, neck at the top
+of the image, hem at the bottom. Four colour markers are painted on it: yellow on the right
+sleeve's end, magenta on the left sleeve's end, cyan on the right hem corner, orange on the
+left hem corner (right/left as seen in the image). With ``marker_faces="front"`` (default)
+they are on the face that is up at the start only, like stickers, so a marker disappears when
+its part of the shirt is folded over; ``"both"`` paints both faces. The scene is sized so
+that the hem corners start at Algorithm 3's ``InitHemR/L`` image coordinates.
+
+Actions (``Discrete(200)``): ``a = p * 20 + d``.
+
+* ``p`` in [0, 10): pick point ``p = row * 5 + col`` of a 2x5 grid laid over the shirt's
+  current bounding box in the image (inset by ``pick_inset``), each point then moved to the
+  nearest point of the shirt (its nearest projected vertex), so every pick lands on cloth;
+  row 0 is the top of the image, col 0 the left.
+* ``d`` in [0, 20): drop point ``d = row * 5 + col`` of a fixed 5x4 table grid (5 columns,
+  4 rows) at ``u`` in (0.15, 0.325, 0.5, 0.675, 0.85), ``v`` in (0.208, 0.4, 0.6, 0.8),
+  which contains Algorithm 3's hem targets (0.325, 0.208) and (0.675, 0.208).
+
+Reward: :func:`shirt_reward` on the markers found by colour segmentation of the
+observation (``reward_source="image"``) or by rasterising the vertex positions
+(``reward_source="state"``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from .base import ClothEnv, check, check_float, check_int
+from .markers import Marker, find_markers
+from .scene import SceneSpec, tshirt_scene
+
+INIT_HEM = {"hem_r": (0.675, 0.8), "hem_l": (0.325, 0.8)}
+TARGET_HEM = {"hem_r": (0.675, 0.208), "hem_l": (0.325, 0.208)}
+SLEEVES = ("sleeve_r", "sleeve_l")
+HEMS = ("hem_r", "hem_l")
+MARKERS = SLEEVES + HEMS
+
+
+def _l1(a, b) -> float:
+    return float(abs(a[0] - b[0]) + abs(a[1] - b[1]))
+
+
+def shirt_reward(markers: Mapping[str, Marker]) -> tuple[float, dict]:
+    """The t-shirt reward: Algorithm 3 of the paper as DESIGN.md reads it (**ours**).
+
+    ``markers`` maps ``sleeve_r, sleeve_l, hem_r, hem_l`` to objects with ``position``
+    (u, v) in normalised image coordinates and ``visible`` (bool). Returns the reward and its
+    terms. With ``|.|`` the L1 norm:
+
+    * **sleeve term** — if a hem marker is visible: ``c`` = mean position of the visible hem
+      markers and the term is ``-sum(|sleeve - c|)`` over the *visible* sleeve markers (a
+      sleeve marker that cannot be seen is folded under and counts 0: the paper's listing
+      leaves that case open); if no hem marker is visible (the hem is folded over) the
+      term is ``1``.
+    * **hem term** — if a sleeve marker is visible: ``sum(|InitHem - TargetHem| -
+      |hem - TargetHem|)`` over the visible hem markers (0 for a hidden one); else 0.
+
+    reward = sleeve term + hem term. Folding the sleeves in raises it from about -1.8 to
+    0; folding the hem over (markers hidden) gives 1.
+    """
+    hems = [k for k in HEMS if markers[k].visible]
+    sleeves = [k for k in SLEEVES if markers[k].visible]
+    if hems:
+        c = np.mean([markers[k].position for k in hems], axis=0)
+        sleeve_term = -sum(_l1(markers[s].position, c) for s in sleeves)
+    else:
+        sleeve_term = 1.0
+    hem_term = 0.0
+    if sleeves:
+        hem_term = sum(_l1(INIT_HEM[k], TARGET_HEM[k]) - _l1(markers[k].position, TARGET_HEM[k])
+                       for k in hems)
+    return float(sleeve_term + hem_term), {"sleeve_term": float(sleeve_term),
+                                           "hem_term": float(hem_term)}
+
+
+class TShirtEnv(ClothEnv):
+    """``dpnlab/TShirt-v0``. Constructor keywords (all optional) are the task's parameters;
+    see :class:`tasks.cloth.base.ClothEnv` for the shared ones."""
+
+    n_pick = 10
+    n_drop = 20
+    label_names = ["table", "shirt_front", "shirt_back"] + [f"marker_{k}" for k in MARKERS]
+    DROP_U = (0.15, 0.325, 0.5, 0.675, 0.85)
+    DROP_V = (0.208, 0.4, 0.6, 0.8)
+
+    def __init__(
+        self,
+        *,
+        view_size: float = 0.7,
+        body_columns: int = 7,
+        body_rows: int = 11,
+        sleeve_columns: int = 4,
+        mass: float = 0.06,
+        marker_faces: str = "front",
+        marker_min_pixels: int = 3,
+        pick_inset: float = 0.05,
+        demo_noise: float = 0.3,
+        **kwargs,
+    ):
+        self.view_size = check_float(view_size, "view_size", 0.05, 5.0)
+        self.body_columns = check_int(body_columns, "body_columns", 4, 41)
+        self.body_rows = check_int(body_rows, "body_rows", 6, 61)
+        self.sleeve_columns = check_int(sleeve_columns, "sleeve_columns", 3, 41)
+        self.mass = check_float(mass, "mass", 0.0, lo_open=True)
+        check(marker_faces in ("front", "both"), "marker_faces",
+              f"must be 'front' or 'both', got {marker_faces!r}")
+        self.marker_faces = marker_faces
+        self.marker_min_pixels = check_int(marker_min_pixels, "marker_min_pixels", 1)
+        self.pick_inset = check_float(pick_inset, "pick_inset", 0.0, 0.49)
+        self.demo_noise = check_float(demo_noise, "demo_noise", 0.0, 1.0)
+        super().__init__(**kwargs)
+
+    def _build_scene(self, physics: dict) -> SceneSpec:
+        return tshirt_scene(
+            view_size=self.view_size,
+            body_vertices=(self.body_columns, self.body_rows),
+            sleeve_vertices=self.sleeve_columns,
+            mass=self.mass,
+            marker_faces=self.marker_faces,
+            **physics,
+        )
+
+    # ------------------------------------------------------------------ action grids
+    def pick_points(self) -> np.ndarray:
+        uv = self.vertex_uv()
+        (u0, v0), (u1, v1) = uv.min(axis=0), uv.max(axis=0)
+        k = self.pick_inset
+        grid = np.asarray([(u0 + (u1 - u0) * (k + (1 - 2 * k) * col / 4),
+                            v0 + (v1 - v0) * (k + (1 - 2 * k) * row))
+                           for row in range(2) for col in range(5)])
+        nearest = np.argmin(((grid[:, None, :] - uv[None, :, :]) ** 2).sum(-1), axis=1)
+        return uv[nearest]
+
+    def drop_points(self) -> np.ndarray:
+        return np.asarray([(u, v) for v in self.DROP_V for u in self.DROP_U])
+
+    def _pick_name(self, p: int) -> str:
+        return f"{('top', 'bottom')[p // 5]} row, column {p % 5} of the shirt"
+
+    def _drop_name(self, d: int) -> str:
+        u, v = self.drop_points()[d]
+        return f"table at (u={u:.3f}, v={v:.3f})"
+
+    # ------------------------------------------------------------------ reward
+    def markers(self, labels: np.ndarray | None = None) -> dict[str, Marker]:
+        labels = self._labels if labels is None else labels
+        found = find_markers(labels, self.label_names, [f"marker_{k}" for k in MARKERS],
+                             self.marker_min_pixels)
+        return {k: found[f"marker_{k}"] for k in MARKERS}
+
+    def _reward_terms(self, labels: np.ndarray) -> tuple[float, dict]:
+        mk = self.markers(labels)
+        r, terms = shirt_reward(mk)
+        terms = {"shirt_reward": r, **terms}
+        for k, m in mk.items():
+            terms[f"{k}_visible"] = m.visible
+        return r, terms
+
+    # ------------------------------------------------------------------ demonstrator
+    def demo_action(self, rng: np.random.Generator) -> int:
+        """Noisy heuristic following the paper's order (sleeves, then hem): with
+        probability ``demo_noise`` a random action; otherwise, while a sleeve marker is
+        visible, pick the pick point nearest it and drop it near the body's centre; then,
+        while a hem marker is visible, pick the point nearest it and drop it at the drop
+        point nearest its target. Drop points are jittered to a neighbour half the time."""
+        n = self.action_space.n
+        if rng.random() < self.demo_noise or self._labels is None:
+            return int(rng.integers(n))
+        mk = self.markers()
+        picks = self.pick_points()
+        drops = self.drop_points()
+        sleeves = [k for k in SLEEVES if mk[k].visible]
+        hems = [k for k in HEMS if mk[k].visible]
+        if sleeves:
+            k = sleeves[int(rng.integers(len(sleeves)))]
+            target = np.array([0.5, 0.6])
+        elif hems:
+            k = hems[int(rng.integers(len(hems)))]
+            target = np.asarray(TARGET_HEM[k])
+        else:
+            return int(rng.integers(n))
+        p = int(np.argmin(((picks - np.asarray(mk[k].position)) ** 2).sum(-1)))
+        dist = ((drops - target) ** 2).sum(-1)
+        order = np.argsort(dist)
+        d = int(order[0] if rng.random() < 0.5 else order[int(rng.integers(1, 4))])
+        return self.action_index(p, d)
