@@ -30,6 +30,7 @@ learn:
   loss_threshold: 0.0 # >0: stop a sub-problem early when an epoch's mean loss is below it
   update_every: episode  # step | episode | iteration   (algo sets its own default)
   eval_episodes: 1    # greedy episodes per iteration for eval/avg_reward
+  diverge_above: 1.0e6  # |loss|, |P|/|Q| or Bellman error above this (or NaN/inf) stops the run as diverged
 
 tracking:
   uri: null           # null = sqlite:///<abs>/runs/mlflow.db ; or http://host:port

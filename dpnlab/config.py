@@ -38,6 +38,7 @@ class LearnConfig:
     loss_threshold: float = 0.0
     update_every: str = "episode"
     eval_episodes: int = 1
+    diverge_above: float = 1.0e6
 
 
 @dataclass
@@ -139,6 +140,7 @@ def validate(cfg: DictConfig | dict) -> Config:
            f"must be at least one minibatch (learn.batch_size={L.batch_size})", L.memory)
     _check(0.0 <= L.gamma < 1.0, "learn.gamma", "must be in [0, 1)", L.gamma)
     _check(L.lr > 0, "learn.lr", "must be > 0", L.lr)
+    _check(L.diverge_above > 0, "learn.diverge_above", "must be > 0", L.diverge_above)
     _check(L.loss_threshold >= 0, "learn.loss_threshold", "must be >= 0 (0 = off)", L.loss_threshold)
     _check(L.optimizer in ("adam", "rmsprop"), "learn.optimizer", "must be adam or rmsprop", L.optimizer)
     _check(L.update_every in ("step", "episode", "iteration"), "learn.update_every",

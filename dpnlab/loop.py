@@ -26,7 +26,7 @@ from dpnlab import demos
 from dpnlab.agents import agent_class
 from dpnlab.config import Config, ConfigError
 from dpnlab.memory import Memory
-from dpnlab.metrics import iteration_metrics
+from dpnlab.metrics import Diverged, check_divergence, iteration_metrics
 
 log = logging.getLogger(__name__)
 
@@ -149,7 +149,16 @@ class Run:
         return total / max(n, 1)
 
     def iteration(self, progress=None) -> dict[str, float]:
-        """One iteration: M episodes (updating per episode/step/iteration), one greedy eval, metrics."""
+        """One iteration: M episodes (updating per episode/step/iteration), one greedy eval, metrics.
+
+        Raises :class:`Diverged` (with the iteration number) when learning blows up."""
+        try:
+            return self._iteration(progress)
+        except Diverged as err:
+            err.iteration = err.iteration or self.state.iteration + 1
+            raise
+
+    def _iteration(self, progress=None) -> dict[str, float]:
         cfg, st = self.cfg, self.state
         before = copy.deepcopy(self.agent.net)
         timers = {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0}
@@ -179,9 +188,10 @@ class Run:
             metrics["epsilon"] = self.agent.epsilon()
         if timers["unstable"] + eval_timers["unstable"]:
             metrics["unstable_episodes"] = float(timers["unstable"] + eval_timers["unstable"])
+        check_divergence(metrics, cfg.learn.diverge_above)
         st.iteration += 1
         st.best_eval = max(st.best_eval, metrics["eval/avg_reward"])
-        st.history.append(metrics)
+        st.history.append({"step": st.samples, **metrics})
         return metrics
 
     def greedy_frames(self, max_frames: int = 12) -> list[np.ndarray]:

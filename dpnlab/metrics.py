@@ -3,10 +3,36 @@ how random it still is (entropy), all over the transitions in local memory D."""
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from dpnlab import targets
 from dpnlab.memory import Memory
+
+
+class Diverged(RuntimeError):
+    """Learning blew up: NaN/inf or exploding values. Carries the reason for the run's tag."""
+
+    def __init__(self, reason: str, iteration: int | None = None):
+        super().__init__(reason)
+        self.reason, self.iteration = reason, iteration
+
+
+def check_divergence(metrics: dict[str, float], limit: float) -> None:
+    """Raise :class:`Diverged` when a learning quantity is NaN/inf or beyond ``limit`` in size.
+
+    The paper reports that very large η diverges (exp(η·A) in Eq. 17 overflows, L_η amplifies
+    errors): such a run must stop with a clear reason rather than log NaNs for an hour.
+    """
+    for key in ("loss", "bellman_error", "max_abs_output"):
+        v = metrics.get(key)
+        if v is None:
+            continue
+        if math.isinf(v) or (math.isnan(v) and key != "loss"):
+            raise Diverged(f"{key} is {v}")
+        if not math.isnan(v) and abs(v) > limit:
+            raise Diverged(f"{key} = {v:.3g} exceeds learn.diverge_above={limit:g}")
 
 
 @torch.no_grad()
@@ -16,7 +42,9 @@ def iteration_metrics(agent, before: torch.nn.Module, memory: Memory, window: in
     * ``bellman_error`` (Eq. 18): mean |V_after(s) − (r + γ V_before(s'))|, V = L_η P for
       DPN/DDPN and V = E_π Q under the acting policy for DQN/DDQN (``agent.state_value``);
     * ``policy_kl``: mean KL(π_after ‖ π_before) over the states of D;
-    * ``entropy``: mean entropy of π_after over the states of D.
+    * ``entropy``: mean entropy of π_after over the states of D;
+    * ``max_abs_output``: the largest |P| or |Q| on D (DPP's preferences grow with the action
+      gaps; an explosion here is the first sign of divergence).
     """
     if len(memory) == 0:
         return {}
@@ -33,4 +61,4 @@ def iteration_metrics(agent, before: torch.nn.Module, memory: Memory, window: in
     kl = (pi_after * (pi_after.log() - pi_before.log())).sum(-1)
     entropy = -(pi_after * pi_after.log()).sum(-1)
     return {"bellman_error": float(residual.mean()), "policy_kl": float(kl.mean()),
-            "entropy": float(entropy.mean())}
+            "entropy": float(entropy.mean()), "max_abs_output": float(out_after.abs().max())}

@@ -18,6 +18,7 @@ import torch
 from dpnlab import targets
 from dpnlab.agents import dqn
 from dpnlab.memory import Batch
+from dpnlab.metrics import Diverged
 
 
 class Agent(dqn.Agent):
@@ -31,6 +32,8 @@ class Agent(dqn.Agent):
 
     def act(self, obs: np.ndarray, greedy: bool = False) -> int:
         out = self.outputs(torch.from_numpy(np.asarray(obs))[None])[0]
+        if not torch.isfinite(out).all():
+            raise Diverged("non-finite action preferences while acting")
         if greedy:
             return int(out.argmax())
         probs = self.policy_probs(out.double()).cpu().numpy()

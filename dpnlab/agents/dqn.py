@@ -14,6 +14,7 @@ The only thing DPN changes is :meth:`teaching_signal` (and the policy read from 
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any
 
 import numpy as np
@@ -22,6 +23,7 @@ import torch.nn.functional as F
 
 from dpnlab import targets
 from dpnlab.memory import Batch, Memory
+from dpnlab.metrics import Diverged
 from dpnlab.nets import ImageNet
 
 SIGNAL_CHUNK = 512  # rows per no-grad forward pass when computing the signals for all of D
@@ -111,10 +113,12 @@ class Agent:
         if len(memory) < self.learn.batch_size:
             return None
         batch = memory.sample(self.learn.batch_size, self.gen)
-        loss = self.descend(batch, self.teaching_signal(batch))
+        loss = float(self.descend(batch, self.teaching_signal(batch)))
+        if not math.isfinite(loss):
+            raise Diverged(f"non-finite loss ({loss}) at gradient step {self.grad_steps}")
         if self.env_steps % self.algo.target_every == 0:
             self.sync_target()
-        return float(loss)
+        return loss
 
     def update(self, memory: Memory, n_updates: int, precompute: bool = True) -> float:
         """UpdatePNetwork(θ, θ⁻, D, N) (Algorithm 1); returns the mean minibatch loss.
@@ -137,6 +141,9 @@ class Agent:
                 losses.extend(epoch_losses)
                 if self.learn.loss_threshold > 0 and float(torch.stack(epoch_losses).mean()) < self.learn.loss_threshold:
                     break
+            sub_loss = float(torch.stack(losses[-len(epoch_losses):]).mean())  # one sync per sub-problem
+            if not math.isfinite(sub_loss):
+                raise Diverged(f"non-finite loss ({sub_loss}) in UpdatePNetwork")
             self.sync_target()
         return float(torch.stack(losses).mean()) if losses else float("nan")
 
