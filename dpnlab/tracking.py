@@ -8,20 +8,24 @@ would otherwise pick ``./mlruns`` depending on the working directory.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import random
 import subprocess
 import time
 from pathlib import Path
-from typing import Callable, TypeVar
+from typing import Callable, Iterator, TypeVar
 
-from mlflow.entities import Metric, RunStatus
+from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 RETRY_SECONDS = 120.0
+LOCK_SECONDS = 300.0
+RETRIES = {"count": 0}   # "database is locked" retries in this process (tests and diagnostics read it)
 
 
 def runs_root() -> Path:
@@ -47,9 +51,47 @@ def _retry(fn: Callable[[], T], what: str) -> T:
             text = str(err).lower()
             if ("locked" not in text and "busy" not in text) or time.monotonic() > deadline:
                 raise
+            RETRIES["count"] += 1
             log.debug("%s: database busy, retrying in %.2fs", what, delay)
             time.sleep(delay * (1 + random.random()))
             delay = min(delay * 2, 2.0)
+
+
+def sqlite_path(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///`` URI (None for servers and in-memory stores)."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    path = uri.removeprefix("sqlite:///").split("?", 1)[0]
+    return None if path in ("", ":memory:") else Path(path)
+
+
+@contextlib.contextmanager
+def store_lock(db: Path) -> Iterator[None]:
+    """An exclusive lock on ``<db>.lock`` (``flock``): serialises the first-time creation of
+    the sqlite store between processes. MLflow creates the tables and runs its alembic
+    migrations when the first client touches a fresh file; two processes doing that at once
+    fail ("duplicate column name", "table already exists") — the race of a fresh
+    ``dpnlab sweep hydra/launcher=joblib``. Once the schema exists the lock is held only
+    for the cheap "all tables exist" check. No-op where ``fcntl`` is missing (Windows)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover
+        yield
+        return
+    fd = os.open(f"{db}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        deadline = time.monotonic() + LOCK_SECONDS
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"{db}.lock held for over {LOCK_SECONDS:.0f}s") from None
+                time.sleep(0.05)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def git_commit(cwd: Path | None = None) -> str:
@@ -65,10 +107,14 @@ class Tracker:
 
     def __init__(self, uri: str | None, experiment: str, artifacts: str | None = None):
         self.uri = uri or default_uri()
-        if self.uri.startswith("sqlite:///"):
-            Path(self.uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
-        self.client = MlflowClient(tracking_uri=self.uri)
         self.experiment_name = experiment
+        self._db = sqlite_path(self.uri)
+        if self._db is None:
+            self.client = MlflowClient(tracking_uri=self.uri)
+        else:
+            self._db.parent.mkdir(parents=True, exist_ok=True)
+            with store_lock(self._db):   # MlflowClient builds the store (schema, migrations) here
+                self.client = _retry(lambda: MlflowClient(tracking_uri=self.uri), "open store")
         self.run_id: str | None = None
         self._artifact_location = None
         if self.uri.startswith("sqlite:"):
@@ -86,7 +132,10 @@ class Tracker:
                 if exp is None:
                     raise
                 return exp.experiment_id
-        return _retry(get_or_create, "experiment")
+        if self._db is None:
+            return _retry(get_or_create, "experiment")
+        with store_lock(self._db):       # no create/create race between parallel jobs
+            return _retry(get_or_create, "experiment")
 
     def start(self, run_name: str, params: dict[str, str], tags: dict[str, str]) -> str:
         exp_id = self.experiment_id()
@@ -109,6 +158,16 @@ class Tracker:
         batch = [Metric(k, float(v), ts, step) for k, v in metrics.items()]
         _retry(lambda: self.client.log_batch(self.run_id, metrics=batch), "metrics")
 
+    def log_missing(self, history: list[dict]) -> int:
+        """Log the checkpointed iterations whose metrics the store lacks (resume after a kill
+        between the checkpoint and the metric write): no step missing, none duplicated."""
+        have = {m.step for m in _retry(lambda: self.client.get_metric_history(self.run_id, "train/avg_reward"),
+                                       "history")}
+        missing = [h for h in history if h["step"] not in have]
+        for h in missing:
+            self.log_metrics({k: v for k, v in h.items() if k != "step"}, step=h["step"])
+        return len(missing)
+
     def set_tags(self, tags: dict[str, str]) -> None:
         from mlflow.entities import RunTag
         _retry(lambda: self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()]), "tags")
@@ -125,7 +184,3 @@ class Tracker:
     def finish(self, status: str = "FINISHED") -> None:
         if self.run_id is not None:
             _retry(lambda: self.client.set_terminated(self.run_id, status=status), "terminate")
-
-    @staticmethod
-    def status_names() -> list[str]:
-        return [RunStatus.to_string(s) for s in RunStatus.all_status()]
