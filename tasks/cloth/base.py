@@ -94,10 +94,10 @@ class ClothEnv(gym.Env):
         elastic_damping: float = 0.002,
         air_damping: float = 5e-3,
         timestep: float = 0.01,
-        solver_iterations: int = 20,
+        solver_iterations: int = 10,
         lift_height: float = 0.08,
-        gripper_speed: float = 1.0,
-        settle_steps: int = 50,
+        gripper_speed: float = 1.5,
+        settle_steps: int = 40,
         settle_velocity: float = 0.03,
         color_tolerance: float = 0.25,
     ):

@@ -48,7 +48,7 @@ class HandkerchiefEnv(ClothEnv):
     ):
         self.cloth_size = check_float(cloth_size, "cloth_size", 0.02, 2.0)
         self.vertex_count = check_int(vertex_count, "vertex_count", 3, 41)
-        self.mass = check_float(mass, "mass", 0.0, lo_open=True)
+        self.mass = check_float(mass, "mass", 1e-4, 100.0)
         self.view_size = check_float(view_size, "view_size", 0.05, 5.0)
         self.pick_inset = check_float(pick_inset, "pick_inset", 0.0, 0.49)
         self.drop_extent = check_float(drop_extent, "drop_extent", 0.0, 0.5)

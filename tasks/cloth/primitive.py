@@ -20,8 +20,23 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import mujoco
-import numpy as np
+from . import render as _render  # noqa: F401  (selects MUJOCO_GL before mujoco is imported)
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+#: MuJoCo warnings that mean the simulation can no longer be trusted (all but the
+#: informational ones); their counters are cleared by ``mj_resetData`` at every reset.
+_BAD_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_INERTIA,
+    mujoco.mjtWarning.mjWARN_CONTACTFULL,
+    mujoco.mjtWarning.mjWARN_CNSTRFULL,
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+    mujoco.mjtWarning.mjWARN_BADCTRL,
+)
 
 
 @dataclass(frozen=True)
@@ -81,8 +96,7 @@ class PickAndDrop:
             return "vertices far outside the scene"
         if pos[:, 2].min() < -0.05:
             return "cloth fell through the table"
-        for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
-                  mujoco.mjtWarning.mjWARN_BADQPOS):
+        for w in _BAD_WARNINGS:
             if data.warning[int(w)].number > 0:
                 return f"MuJoCo warning {w.name}"
         return ""

@@ -98,17 +98,34 @@ def select_gl_backend() -> str:
     chosen = os.environ.get("MUJOCO_GL", "")
     if chosen:
         return chosen
-    if "mujoco" in sys.modules:
-        logger.warning(
-            "mujoco was imported before tasks.cloth chose MUJOCO_GL; offscreen rendering may "
-            "fail. Set MUJOCO_GL=egl (or osmesa) in the environment before starting Python."
-        )
+    late = "mujoco" in sys.modules
     for name, probe in (("egl", _egl_works), ("osmesa", _osmesa_works)):
         if probe():
             os.environ["MUJOCO_GL"] = name
+            if late:
+                _swap_gl_context(name)
             return name
     logger.warning("no headless OpenGL backend found: %s", APT_HINT)
     return ""
+
+
+def _swap_gl_context(name: str) -> None:
+    """mujoco was imported before ``MUJOCO_GL`` was set, so it chose its default (GLFW,
+    which needs a display). Point its renderer at the headless backend instead; this works
+    as long as PyOpenGL has not been initialised for another platform yet."""
+    try:
+        import importlib
+
+        gl_context = importlib.import_module("mujoco.rendering.classic.gl_context")
+        backend = importlib.import_module(f"mujoco.{name}")
+        gl_context.GLContext = backend.GLContext
+        logger.info("mujoco was imported before MUJOCO_GL was set; switched it to %s", name)
+    except Exception as exc:  # noqa: BLE001
+        logger.warning(
+            "mujoco was imported before tasks.cloth chose MUJOCO_GL=%s and could not be "
+            "switched (%s); set MUJOCO_GL=%s in the environment before starting Python",
+            name, exc, name,
+        )
 
 
 GL_BACKEND = select_gl_backend()

@@ -105,7 +105,7 @@ class TShirtEnv(ClothEnv):
         self.body_columns = check_int(body_columns, "body_columns", 4, 41)
         self.body_rows = check_int(body_rows, "body_rows", 6, 61)
         self.sleeve_columns = check_int(sleeve_columns, "sleeve_columns", 3, 41)
-        self.mass = check_float(mass, "mass", 0.0, lo_open=True)
+        self.mass = check_float(mass, "mass", 1e-4, 100.0)
         check(marker_faces in ("front", "both"), "marker_faces",
               f"must be 'front' or 'both', got {marker_faces!r}")
         self.marker_faces = marker_faces
