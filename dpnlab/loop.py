@@ -31,6 +31,8 @@ from dpnlab.metrics import Diverged, check_divergence, iteration_metrics
 log = logging.getLogger(__name__)
 
 CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_FORMAT = 1
+CHECKPOINT_KEYS = ("format", "algo", "env_id", "config", "n_actions", "run_id", "agent", "memory", "loop")
 
 
 def resolve_device(name: str) -> torch.device:
@@ -215,7 +217,9 @@ class Run:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self, run_id: str | None) -> dict:
-        return {"format": 1, "algo": self.cfg.algo.name, "env_id": self.cfg.task.env_id,
+        from omegaconf import OmegaConf
+        return {"format": CHECKPOINT_FORMAT, "algo": self.cfg.algo.name, "env_id": self.cfg.task.env_id,
+                "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)),
                 "n_actions": self.n_actions, "task": self.cfg.task.kwargs, "run_id": run_id,
                 "agent": self.agent.state_dict(), "memory": self.memory.state_dict(),
                 "loop": self.state.__dict__.copy(), "init_loss": self.init_loss,
@@ -240,3 +244,26 @@ class Run:
         self.state = LoopState(**state["loop"])
         self.init_loss = state["init_loss"]
         torch.set_rng_state(state["torch_rng"])
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint file written by :meth:`Run.save_checkpoint`, or ConfigError naming it.
+
+    ``weights_only=True``: a checkpoint holds tensors and plain data only, so a file from
+    elsewhere cannot run code on load.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / CHECKPOINT
+    if not p.is_file():
+        raise ConfigError(f"resume: no checkpoint at {p}")
+    try:
+        state = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated zip, random bytes, pickle of something else
+        raise ConfigError(f"checkpoint {p}: truncated or corrupt ({type(err).__name__})") from None
+    if not isinstance(state, dict) or any(k not in state for k in CHECKPOINT_KEYS):
+        raise ConfigError(f"checkpoint {p}: not a dpnlab checkpoint (missing fields)")
+    if state["format"] != CHECKPOINT_FORMAT:
+        raise ConfigError(f"checkpoint {p}: format {state['format']}, this dpnlab reads {CHECKPOINT_FORMAT}")
+    state["path"] = str(p)
+    return state
