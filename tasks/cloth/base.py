@@ -95,7 +95,7 @@ class ClothEnv(gym.Env):
         air_damping: float = 5e-3,
         timestep: float = 0.01,
         solver_iterations: int = 10,
-        lift_height: float = 0.08,
+        lift_height: float = 0.12,
         gripper_speed: float = 1.5,
         settle_steps: int = 40,
         settle_velocity: float = 0.03,

@@ -42,7 +42,7 @@ class HandkerchiefEnv(ClothEnv):
         mass: float = 0.03,
         view_size: float = 0.7,
         pick_inset: float = 0.1,
-        drop_extent: float = 0.2,
+        drop_extent: float = 0.25,
         demo_noise: float = 0.3,
         **kwargs,
     ):
