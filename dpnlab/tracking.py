@@ -95,6 +95,9 @@ def store_lock(db: Path) -> Iterator[None]:
 
 
 def git_commit(cwd: Path | None = None) -> str:
+    """HEAD of the git checkout holding the dpnlab source (not of the working directory, which
+    may be any folder or another repository); "unknown" for an installed wheel."""
+    cwd = cwd or Path(__file__).resolve().parent
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, timeout=5)
         return out.stdout.strip() or "unknown"
