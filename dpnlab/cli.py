@@ -280,25 +280,55 @@ def _train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
 class SweepSummary(Callback):
     """Hydra callback: at the end of a multirun, a table of the jobs' statuses and results.
 
-    Each job writes ``summary.json`` to its own output dir, whatever launcher ran it (basic,
-    joblib, submitit), so the table is read from disk, not from the launcher's return values.
+    Each job writes ``job.json`` (its MLflow run id) when it starts and ``summary.json`` when it
+    ends, whatever launcher ran it (basic, joblib, submitit), so the table is read from disk,
+    not from the launcher's return values. A job with the first and not the second was killed:
+    its MLflow run is marked KILLED instead of staying RUNNING forever.
     """
 
     failed = 0
+    sweep_dir: Path | None = None
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        SweepSummary.sweep_dir = Path(config.hydra.sweep.dir)
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
-        from dpnlab import console
-        sweep_dir = Path(config.hydra.sweep.dir)
-        rows = []
-        for f in sorted(sweep_dir.glob(f"*/{SUMMARY}"), key=lambda p: p.parent.name):
-            try:
-                s = json.loads(f.read_text())
-            except (OSError, json.JSONDecodeError):
-                s = {"status": "unreadable"}
-            rows.append({"job": f.parent.name, **s})
-        console.print_sweep_summary(rows)
-        SweepSummary.failed = sum(r.get("status") != "finished" for r in rows)
-        console.console.print(f"sweep dir: {sweep_dir}")
+        report_sweep(Path(config.hydra.sweep.dir))
+
+
+def report_sweep(sweep_dir: Path) -> list[dict]:
+    """Print the sweep table from the job dirs; mark killed jobs' runs; count the failures."""
+    from dpnlab import console
+    rows = []
+    for job_dir in sorted((d for d in sweep_dir.glob("*") if (d / ".hydra").is_dir()),
+                          key=lambda d: (len(d.name), d.name)):
+        summary, started = job_dir / SUMMARY, job_dir / JOB
+        try:
+            row = json.loads(summary.read_text()) if summary.is_file() else {"status": "killed"}
+        except (OSError, json.JSONDecodeError):
+            row = {"status": "unreadable"}
+        if row["status"] == "killed" and started.is_file():
+            _mark_killed(json.loads(started.read_text()))
+        if "algo" not in row:
+            job_cfg = OmegaConf.load(job_dir / ".hydra" / "config.yaml")
+            row |= {"algo": job_cfg.algo.name, "eta": job_cfg.eta, "seed": job_cfg.seed}
+        rows.append({"job": job_dir.name.split("-")[0], **row})
+    console.print_sweep_summary(rows)
+    SweepSummary.failed = sum(r.get("status") != "finished" for r in rows)
+    console.console.print(f"sweep dir: {sweep_dir}")
+    return rows
+
+
+def _mark_killed(job: dict) -> None:
+    from dpnlab.tracking import Tracker
+    try:
+        t = Tracker(job["tracking_uri"], "unused")
+        t.run_id = job["run_id"]
+        if t.client.get_run(t.run_id).info.status == "RUNNING":
+            t.set_tags({"status": "killed"})
+            t.finish("KILLED")
+    except Exception as err:  # the table matters more than the mark
+        log.warning("could not mark run %s killed: %s", job.get("run_id"), err)
 
 
 # ---------------------------------------------------------------------------------- demo
@@ -350,7 +380,7 @@ def ui(argv: list[str]) -> int:
 
 
 # ---------------------------------------------------------------------------------- dispatch
-_CONF = "pkg://conf"
+_CONF = "pkg://dpnlab_conf"
 train_app = hydra.main(version_base=None, config_path=_CONF, config_name="config")(_train_entry)
 demo_app = hydra.main(version_base=None, config_path=_CONF, config_name="config")(_demo_entry)
 
@@ -361,10 +391,15 @@ def _run_hydra(app, argv: list[str], job_name: str) -> int:
     flags = [a for a in argv if a in ("--multirun", "-m")]
     rest = [a for a in argv if a not in ("--multirun", "-m")]
     sys.argv = [f"dpnlab {job_name}", *flags, f"hydra.job.name={job_name}", *rest]
+    SweepSummary.sweep_dir = None
     try:
         app()
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else 1
+        if SweepSummary.sweep_dir is not None and code != 0:
+            # the launcher itself failed (e.g. a worker process was killed): still report the jobs
+            report_sweep(SweepSummary.sweep_dir)
+            return code
         # Hydra exits 1 for errors in the overrides/composition (unknown group option, bad
         # syntax, unknown key): those are input errors too, so they get code 2.
         return 2 if code == 1 and not _job_started else code

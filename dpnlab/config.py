@@ -220,5 +220,5 @@ def compose(overrides: list[str] | None = None) -> Config:
     from hydra.core.global_hydra import GlobalHydra
 
     GlobalHydra.instance().clear()
-    with initialize_config_module(config_module="conf", version_base=None):
+    with initialize_config_module(config_module="dpnlab_conf", version_base=None):
         return validate(hydra_compose("config", overrides=list(overrides or [])))

@@ -81,5 +81,5 @@ def print_run_summary(summary: Mapping[str, object]) -> None:
 
 
 def print_sweep_summary(rows: list[Mapping[str, object]]) -> None:
-    cols = ["job", "status", "eta", "seed", "train/avg_reward", "eval/avg_reward", "error"]
+    cols = ["job", "status", "algo", "eta", "seed", "train/avg_reward", "eval/avg_reward", "error"]
     console.print(table(f"sweep summary ({len(rows)} jobs)", rows, cols))

@@ -8,11 +8,16 @@ from __future__ import annotations
 
 import importlib
 
+from dpnlab.config import ConfigError
+
 
 def agent_class(family: str):
-    """The ``Agent`` class of ``dpnlab.agents.<family>``."""
-    try:
-        module = importlib.import_module(f"dpnlab.agents.{family}")
-    except ModuleNotFoundError as err:
-        raise ValueError(f"algo.family: no agent module dpnlab.agents.{family}") from err
-    return module.Agent
+    """The ``Agent`` class of ``dpnlab.agents.<family>``, or of the module ``family`` when it is
+    a module name (an algorithm kept outside dpnlab, with its yaml on ``hydra.searchpath``)."""
+    for name in (f"dpnlab.agents.{family}", family):
+        try:
+            return importlib.import_module(name).Agent
+        except ModuleNotFoundError as err:
+            if err.name not in (name, name.rpartition(".")[0] or name):
+                raise  # the module exists but one of its own imports is missing
+    raise ConfigError(f"algo.family: no agent module dpnlab.agents.{family} or {family}")
