@@ -68,15 +68,17 @@ def check_runs(client: MlflowClient, experiment: str, n: int, seeds: list[int]) 
     return runs
 
 
-def sweep_table_jobs(stdout: str) -> dict[str, str]:
-    """job name -> status, from the sweep summary table's rows."""
-    rows = {}
-    for line in stdout.splitlines():
-        cells = [c.strip() for c in line.replace("┃", "│").split("│")]
-        cells = [c for c in cells if c]
-        if len(cells) >= 2 and cells[0][:1].isdigit() and "-s" in cells[0]:
-            rows[cells[0]] = cells[1]
-    return rows
+def sweep_table(stdout: str) -> list[dict[str, str]]:
+    """The rows of the sweep summary table (rich box drawing), as dicts keyed by its header."""
+    lines = stdout[stdout.index("sweep summary"):].splitlines()
+    header = next([c.strip() for c in ln.split("┃")[1:-1]] for ln in lines if ln.startswith("┃"))
+    return [dict(zip(header, (c.strip() for c in ln.split("│")[1:-1]))) for ln in lines
+            if ln.startswith("│")]
+
+
+def table_status(stdout: str) -> dict[int, str]:
+    """seed -> status, from the sweep summary table."""
+    return {int(r["seed"]): r["status"] for r in sweep_table(stdout)}
 
 
 def summaries(sweep_root: Path) -> list[dict]:
@@ -95,7 +97,7 @@ def test_joblib_sweep_four_parallel_jobs_one_sqlite_store(tmp_path: Path):
     assert "locked" not in p.stdout + p.stderr
     client = MlflowClient(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")
     check_runs(client, "smoke", 4, [0, 1, 2, 3])
-    assert sorted(sweep_table_jobs(p.stdout).values()) == ["finished"] * 4
+    assert table_status(p.stdout) == {0: "finished", 1: "finished", 2: "finished", 3: "finished"}
     assert [s["status"] for s in summaries(tmp_path / "runs" / "sweeps")] == ["finished"] * 4
 
 
@@ -113,9 +115,7 @@ def test_submitit_local_sweep(tmp_path: Path):
     client = MlflowClient(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")
     runs = check_runs(client, "smoke", 2, [0, 1])
     assert {r.data.params["threads"] for r in runs} == {"1"}
-    table = sweep_table_jobs(p.stdout)
-    assert sorted(table) == ["0-ddpn-eta1.0-s0", "1-ddpn-eta1.0-s1"], table
-    assert set(table.values()) == {"finished"}
+    assert table_status(p.stdout) == {0: "finished", 1: "finished"}
     sweep_dirs = list((tmp_path / "runs" / "sweeps").glob("*/*"))
     assert len(sweep_dirs) == 1
     logs = list(sweep_dirs[0].glob(".submitit/*/*_log.out"))
@@ -209,7 +209,7 @@ def test_submitit_slurm_executor_with_fake_sbatch(tmp_path: Path):
     client = MlflowClient(f"sqlite:///{work / 'runs' / 'mlflow.db'}")
     runs = check_runs(client, "smoke", 2, [0, 1])
     assert {r.data.params["threads"] for r in runs} == {"1"}
-    assert sorted(sweep_table_jobs(p.stdout).values()) == ["finished"] * 2
+    assert table_status(p.stdout) == {0: "finished", 1: "finished"}
 
 
 # ------------------------------------------------------------------------------ tracking server
