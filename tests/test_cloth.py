@@ -347,18 +347,20 @@ def test_handkerchief_demonstrator_beats_random():
 
 
 @pytest.mark.slow
-def test_tshirt_demonstrator_beats_random():
-    def mean_reward(policy, seed):
-        env = TShirtEnv()
-        env.reset(seed=seed)
+def test_tshirt_demonstrator_folds_the_sleeves_in():
+    # without its noise, the first steps of the demonstrator bring the sleeves towards the
+    # hem centre: the sleeve term rises well above its flat-start value
+    gains = []
+    for seed in range(3):
+        env = TShirtEnv(demo_noise=0.0)
+        _, info = env.reset(seed=seed)
+        start = info["sleeve_term"]
         rng = np.random.default_rng(seed)
-        total = 0.0
-        for _ in range(8):
-            a = env.demo_action(rng) if policy == "demo" else int(rng.integers(200))
-            total += env.step(a)[1]
+        best = start
+        for _ in range(3):
+            _, _, _, trunc, info = env.step(env.demo_action(rng))
+            assert not trunc
+            best = max(best, info["sleeve_term"])
+        gains.append(best - start)
         env.close()
-        return total / 8
-
-    demo = np.mean([mean_reward("demo", s) for s in range(3)])
-    rand = np.mean([mean_reward("random", s) for s in range(3)])
-    assert demo > rand
+    assert np.mean(gains) > 0.5

@@ -8,7 +8,7 @@ task:
   experiment: tshirt
   reward_source: image   # image: markers by colour segmentation; state: same from vertices
   perturbation: 0.0      # random initial pose (0..1: up to 3 cm and 15 deg); 0 = the paper's setting
-  marker_faces: front    # front: markers on the face up at start only (hidden once folded); both
+  marker_faces: both     # both faces carry the markers; front: only the face up at start
   marker_min_pixels: 3   # a marker is visible with at least this many pixels of its colour
   stiffness: 20000.0     # Young's modulus of the bending elasticity, Pa
   friction: 0.8          # cloth-cloth and cloth-table friction

@@ -99,21 +99,30 @@ class HandkerchiefEnv(ClothEnv):
     # ------------------------------------------------------------------ demonstrator
     def demo_action(self, rng: np.random.Generator) -> int:
         """Noisy heuristic: with probability ``demo_noise`` a random action; otherwise pick
-        a pick point that lies on green (a part not yet flipped; any point if none) and drop
-        it at the table point farthest across the cloth's centre, which folds that part over.
-        It flips a good share of the cloth in a few steps but often undoes earlier folds."""
+        one of the pick points that lie on green (a part not yet turned over), preferring
+        corners, and drop it at the table point farthest across the cloth's centre, which
+        turns that part over. With no green under any pick point it makes the smallest move
+        it can (pick and drop points closest together) to keep what it has. It turns much of
+        the cloth over in a few steps but is far from optimal: it ignores how the cloth lies
+        and often crumples or partly undoes earlier folds."""
         n = self.action_space.n
         if rng.random() < self.demo_noise or self._labels is None:
             return int(rng.integers(n))
         labels = self._labels
         size = labels.shape[0]
         picks = self.pick_points()
+        drops = self.drop_points()
         green = self.label_names.index("green")
         idx = np.clip((picks * size).astype(int), 0, size - 1)
         on_green = [p for p in range(self.n_pick) if labels[idx[p, 1], idx[p, 0]] == green]
-        p = int(rng.choice(on_green)) if on_green else int(rng.integers(self.n_pick))
+        if not on_green:
+            dist = ((picks[:, None, :] - drops[None, :, :]) ** 2).sum(-1)
+            p, d = np.unravel_index(int(np.argmin(dist)), dist.shape)
+            return self.action_index(int(p), int(d))
+        corners = [p for p in on_green if p % 3 != 1]
+        pool = corners if corners and rng.random() < 0.7 else on_green
+        p = int(rng.choice(pool))
         centre = self.vertex_uv().mean(axis=0)
-        across = centre - picks[p]
-        score = (self.drop_points() - picks[p]) @ across
+        score = (drops - picks[p]) @ (centre - picks[p])
         d = int(np.argmax(score))
         return self.action_index(p, d)

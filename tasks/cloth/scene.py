@@ -305,7 +305,7 @@ def tshirt_scene(
     timestep: float = 0.01,
     solver_iterations: int = 60,
     selfcollide: str = "auto",
-    marker_faces: str = "front",
+    marker_faces: str = "both",
 ) -> SceneSpec:
     """A flat T-shirt (body + two sleeves, one sheet), neck up in the image (world +y), hem
     down, with four colour markers: the triangles touching each sleeve's outer end and each

@@ -3,10 +3,13 @@
 A T-shaped cloth (body and two sleeves, one sheet) lies flat on the table, neck at the top
 of the image, hem at the bottom. Four colour markers are painted on it: yellow on the right
 sleeve's end, magenta on the left sleeve's end, cyan on the right hem corner, orange on the
-left hem corner (right/left as seen in the image). With ``marker_faces="front"`` (default)
-they are on the face that is up at the start only, like stickers, so a marker disappears when
-its part of the shirt is folded over; ``"both"`` paints both faces. The scene is sized so
-that the hem corners start at Algorithm 3's ``InitHemR/L`` image coordinates.
+left hem corner (right/left as seen in the image). With ``marker_faces="both"`` (default)
+they are painted on both faces, so a marker disappears only when cloth covers it; with
+``"front"`` they are on the face that is up at the start only, like stickers, so a marker
+also disappears when its part of the shirt is turned over (this makes the reward's
+"hem not visible: 1" branch easy to reach by crumpling: a random policy then scores higher
+than the demonstrator). The scene is sized so that the hem corners start at Algorithm 3's
+``InitHemR/L`` image coordinates.
 
 Actions (``Discrete(200)``): ``a = p * 20 + d``.
 
@@ -59,8 +62,10 @@ def shirt_reward(markers: Mapping[str, Marker]) -> tuple[float, dict]:
     * **hem term** — if a sleeve marker is visible: ``sum(|InitHem - TargetHem| -
       |hem - TargetHem|)`` over the visible hem markers (0 for a hidden one); else 0.
 
-    reward = sleeve term + hem term. Folding the sleeves in raises it from about -1.8 to
-    0; folding the hem over (markers hidden) gives 1.
+    reward = sleeve term + hem term. At the flat start it is about -1.6 (sleeves far from
+    the hem centre); bringing the sleeve ends to the hem centre raises it towards 0, moving
+    the hem markers up towards their targets adds up to 2 x 0.592 while a sleeve marker is
+    still in view, and covering the hem markers entirely gives 1.
     """
     hems = [k for k in HEMS if markers[k].visible]
     sleeves = [k for k in SLEEVES if markers[k].visible]
@@ -86,6 +91,7 @@ class TShirtEnv(ClothEnv):
     label_names = ["table", "shirt_front", "shirt_back"] + [f"marker_{k}" for k in MARKERS]
     DROP_U = (0.15, 0.325, 0.5, 0.675, 0.85)
     DROP_V = (0.208, 0.4, 0.6, 0.8)
+    SLEEVE_TARGET = (0.5, 0.6)  # the demonstrator's sleeve drop when no hem marker is seen
 
     def __init__(
         self,
@@ -95,7 +101,7 @@ class TShirtEnv(ClothEnv):
         body_rows: int = 11,
         sleeve_columns: int = 4,
         mass: float = 0.06,
-        marker_faces: str = "front",
+        marker_faces: str = "both",
         marker_min_pixels: int = 3,
         pick_inset: float = 0.05,
         demo_noise: float = 0.3,
@@ -164,9 +170,11 @@ class TShirtEnv(ClothEnv):
     def demo_action(self, rng: np.random.Generator) -> int:
         """Noisy heuristic following the paper's order (sleeves, then hem): with
         probability ``demo_noise`` a random action; otherwise, while a sleeve marker is
-        visible, pick the pick point nearest it and drop it near the body's centre; then,
-        while a hem marker is visible, pick the point nearest it and drop it at the drop
-        point nearest its target. Drop points are jittered to a neighbour half the time."""
+        visible, pick the pick point nearest it and drop it near the hem's centre;
+        then, while a hem marker is visible, pick the point nearest it and drop it near its
+        target (Algorithm 3's TargetHem); with no marker left it makes the smallest move it
+        can (pick and drop points closest together). Drop points are jittered to a
+        neighbour half the time, so it is far from optimal."""
         n = self.action_space.n
         if rng.random() < self.demo_noise or self._labels is None:
             return int(rng.integers(n))
@@ -177,14 +185,17 @@ class TShirtEnv(ClothEnv):
         hems = [k for k in HEMS if mk[k].visible]
         if sleeves:
             k = sleeves[int(rng.integers(len(sleeves)))]
-            target = np.array([0.5, 0.6])
+            # towards the hem centre, which the sleeve term measures against
+            target = (np.mean([mk[h].position for h in hems], axis=0) if hems
+                      else np.asarray(self.SLEEVE_TARGET))
         elif hems:
             k = hems[int(rng.integers(len(hems)))]
             target = np.asarray(TARGET_HEM[k])
         else:
-            return int(rng.integers(n))
+            dist = ((picks[:, None, :] - drops[None, :, :]) ** 2).sum(-1)
+            p, d = np.unravel_index(int(np.argmin(dist)), dist.shape)
+            return self.action_index(int(p), int(d))
         p = int(np.argmin(((picks - np.asarray(mk[k].position)) ** 2).sum(-1)))
-        dist = ((drops - target) ** 2).sum(-1)
-        order = np.argsort(dist)
+        order = np.argsort(((drops - target) ** 2).sum(-1))
         d = int(order[0] if rng.random() < 0.5 else order[int(rng.integers(1, 4))])
         return self.action_index(p, d)
