@@ -26,16 +26,16 @@ for _v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 if hasattr(os, "sched_setaffinity"):  # one core, as a training job would get
     try:
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     except OSError:
         pass
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from tasks.cloth.handkerchief import HandkerchiefEnv  # noqa: E402
-from tasks.cloth.render import GL_BACKEND  # noqa: E402
-from tasks.cloth.tshirt import TShirtEnv  # noqa: E402
+from tasks.cloth.handkerchief import HandkerchiefEnv
+from tasks.cloth.render import GL_BACKEND
+from tasks.cloth.tshirt import TShirtEnv
 
 TARGET_S = 0.3
 BUDGET = 16 * 5 * 30  # Table 2: I x M x T
@@ -63,7 +63,7 @@ def time_actions(env, n: int, seed: int = 0) -> tuple[list[float], list[float], 
             if i and i % EPISODE == 0:
                 env.reset()
             t = time.perf_counter()
-            _, _, _, trunc, info = env.step(int(rng.integers(env.action_space.n)))
+            _, _, _, _trunc, info = env.step(int(rng.integers(env.action_space.n)))
             steps.append(time.perf_counter() - t)
             prim.append(last.get("t", 0.0))
             if info["unstable"]:

@@ -191,7 +191,7 @@ def test_render_and_grid(hk):
 
 # ----------------------------------------------------------------------------- t-shirt
 def test_tshirt_start_markers_and_reward(shirt):
-    obs, info = shirt.reset(seed=0)
+    _obs, info = shirt.reset(seed=0)
     mk = shirt.markers()
     assert all(m.visible for m in mk.values())
     # hem corners start at Algorithm 3's InitHem
@@ -206,7 +206,7 @@ def test_tshirt_sleeve_fold_raises_reward(shirt):
     picks = shirt.pick_points()
     mk = shirt.markers()
     p = int(np.argmin(((picks - np.asarray(mk["sleeve_l"].position)) ** 2).sum(-1)))
-    _, r, _, trunc, info = shirt.step(shirt.action_index(p, 12))  # drop at (0.5, 0.6)
+    _, r, _, trunc, _info = shirt.step(shirt.action_index(p, 12))  # drop at (0.5, 0.6)
     assert not trunc
     assert r > info0["shirt_reward"] + 0.3
 
@@ -270,12 +270,13 @@ def _explode(env):
 
 @pytest.mark.parametrize(
     "kwargs,corrupt",
-    [(dict(timestep=0.5), None), (dict(), _nan_state), (dict(), _explode)],
+    [({"timestep": 0.5}, None), ({}, _nan_state), ({}, _explode)],
     ids=["absurd-timestep", "nan", "exploding-vertex"],
 )
-def test_unstable_simulation_truncates_cleanly(kwargs, corrupt, caplog):
+def test_unstable_simulation_truncates_cleanly(kwargs, corrupt, caplog, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to ./MUJOCO_LOG.TXT
     env = HandkerchiefEnv(**kwargs)
-    obs0, _ = env.reset(seed=0)
+    _obs0, _ = env.reset(seed=0)
     if corrupt is not None:
         corrupt(env)
     with caplog.at_level(logging.WARNING, logger="tasks.cloth.base"):
@@ -301,17 +302,17 @@ def test_unstable_simulation_truncates_cleanly(kwargs, corrupt, caplog):
 @pytest.mark.parametrize(
     "cls,kwargs,name",
     [
-        (HandkerchiefEnv, dict(reward_source="pixels"), "reward_source"),
-        (HandkerchiefEnv, dict(perturbation=-0.1), "perturbation"),
-        (HandkerchiefEnv, dict(vertex_count=2), "vertex_count"),
-        (HandkerchiefEnv, dict(cloth_size="big"), "cloth_size"),
-        (HandkerchiefEnv, dict(stiffness=0.0), "stiffness"),
-        (HandkerchiefEnv, dict(friction=-1.0), "friction"),
-        (HandkerchiefEnv, dict(obs_size=8), "obs_size"),
-        (HandkerchiefEnv, dict(render_mode="human"), "render_mode"),
-        (TShirtEnv, dict(marker_faces="inside"), "marker_faces"),
-        (TShirtEnv, dict(marker_min_pixels=0), "marker_min_pixels"),
-        (TShirtEnv, dict(mass=0.0), "mass"),
+        (HandkerchiefEnv, {"reward_source": "pixels"}, "reward_source"),
+        (HandkerchiefEnv, {"perturbation": -0.1}, "perturbation"),
+        (HandkerchiefEnv, {"vertex_count": 2}, "vertex_count"),
+        (HandkerchiefEnv, {"cloth_size": "big"}, "cloth_size"),
+        (HandkerchiefEnv, {"stiffness": 0.0}, "stiffness"),
+        (HandkerchiefEnv, {"friction": -1.0}, "friction"),
+        (HandkerchiefEnv, {"obs_size": 8}, "obs_size"),
+        (HandkerchiefEnv, {"render_mode": "human"}, "render_mode"),
+        (TShirtEnv, {"marker_faces": "inside"}, "marker_faces"),
+        (TShirtEnv, {"marker_min_pixels": 0}, "marker_min_pixels"),
+        (TShirtEnv, {"mass": 0.0}, "mass"),
     ],
 )
 def test_bad_parameters_name_the_kwarg(cls, kwargs, name):

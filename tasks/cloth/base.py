@@ -19,19 +19,17 @@ Subclasses supply the scene (:meth:`_build_scene`), the pick and drop points, th
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, ClassVar
 
-from . import render as _render  # noqa: F401  (selects MUJOCO_GL before mujoco is imported)
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
 
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from gymnasium import spaces  # noqa: E402
-
-from .markers import rasterize, segment  # noqa: E402
-from .primitive import PickAndDrop, PrimitiveParams  # noqa: E402
-from .render import ClothRenderer  # noqa: E402
-from .scene import SceneSpec  # noqa: E402
+from .markers import rasterize, segment
+from .primitive import PickAndDrop, PrimitiveParams
+from .render import ClothRenderer
+from .scene import SceneSpec
 
 logger = logging.getLogger(__name__)
 
@@ -71,13 +69,13 @@ def check_float(x: Any, name: str, lo: float, hi: float | None = None,
 class ClothEnv(gym.Env):
     """Base class; see the module docstring. Not registered itself."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 2}
 
-    #: (rows, cols) of the pick grid and of the drop grid; set by subclasses
+    #: numbers of pick points and of drop points; set by subclasses
     n_pick: int = 0
     n_drop: int = 0
     #: palette names of the label images (see :mod:`tasks.cloth.markers`)
-    label_names: list[str] = []
+    label_names: tuple[str, ...] = ()
 
     def __init__(
         self,
@@ -110,15 +108,15 @@ class ClothEnv(gym.Env):
         self.perturbation = check_float(perturbation, "perturbation", 0.0, 1.0)
         self.obs_size = check_int(obs_size, "obs_size", 16, 1024)
         self.render_size = check_int(render_size, "render_size", 64, 1024)
-        self._physics = dict(
-            friction=check_float(friction, "friction", 0.0, lo_open=True),
-            table_friction=check_float(table_friction, "table_friction", 0.0, lo_open=True),
-            stiffness=check_float(stiffness, "stiffness", 0.0, lo_open=True),
-            thickness=check_float(thickness, "thickness", 0.0, lo_open=True),
-            damping=check_float(elastic_damping, "elastic_damping", 0.0),
-            timestep=check_float(timestep, "timestep", 0.0, lo_open=True),
-            solver_iterations=check_int(solver_iterations, "solver_iterations", 1, 1000),
-        )
+        self._physics = {
+            "friction": check_float(friction, "friction", 0.0, lo_open=True),
+            "table_friction": check_float(table_friction, "table_friction", 0.0, lo_open=True),
+            "stiffness": check_float(stiffness, "stiffness", 0.0, lo_open=True),
+            "thickness": check_float(thickness, "thickness", 0.0, lo_open=True),
+            "damping": check_float(elastic_damping, "elastic_damping", 0.0),
+            "timestep": check_float(timestep, "timestep", 0.0, lo_open=True),
+            "solver_iterations": check_int(solver_iterations, "solver_iterations", 1, 1000),
+        }
         self.air_damping = check_float(air_damping, "air_damping", 0.0)
         self.color_tolerance = check_float(color_tolerance, "color_tolerance", 0.0, 2.0,
                                            lo_open=True)
@@ -134,7 +132,7 @@ class ClothEnv(gym.Env):
         self.model.dof_damping[:] = self.air_damping
         self.data = mujoco.MjData(self.model)
         self.primitive = PickAndDrop(self.model, self.primitive_params)
-        mat = lambda n: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_MATERIAL, n)  # noqa: E731
+        mat = lambda n: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_MATERIAL, n)
         self._front_mat = np.array([mat(n) for n in self.spec_.front_material])
         self._back_mat = np.array([mat(n) for n in self.spec_.back_material])
         self._front_label = np.array([self.label_names.index(n) for n in self.spec_.front_material])

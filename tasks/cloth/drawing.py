@@ -23,15 +23,15 @@ def draw_points(image: np.ndarray, picks: np.ndarray, drops: np.ndarray) -> np.n
     ax.set_xlim(0, 1)
     ax.set_ylim(1, 0)
     ax.axis("off")
-    fs = max(6, int(round(w / 42)))
+    fs = max(6, round(w / 42))
     for k, (u, v) in enumerate(np.asarray(drops)):
         ax.text(u, v, str(k), ha="center", va="center", fontsize=fs, color="white",
                 fontweight="bold",
-                bbox=dict(boxstyle="square,pad=0.2", fc="black", ec="white", alpha=0.75))
+                bbox={"boxstyle": "square,pad=0.2", "fc": "black", "ec": "white", "alpha": 0.75})
     for k, (u, v) in enumerate(np.asarray(picks)):
         ax.text(u, v, str(k), ha="center", va="center", fontsize=fs, color="black",
                 fontweight="bold",
-                bbox=dict(boxstyle="circle,pad=0.2", fc="white", ec="black", alpha=0.85))
+                bbox={"boxstyle": "circle,pad=0.2", "fc": "white", "ec": "black", "alpha": 0.85})
     canvas.draw()
     out = np.asarray(canvas.buffer_rgba())[:, :, :3]
     return np.ascontiguousarray(out[:h, :w])

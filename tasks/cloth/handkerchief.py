@@ -32,7 +32,7 @@ class HandkerchiefEnv(ClothEnv):
 
     n_pick = 6
     n_drop = 6
-    label_names = ["table", "green", "red"]
+    label_names = ("table", "green", "red")
 
     def __init__(
         self,

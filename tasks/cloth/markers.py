@@ -18,6 +18,7 @@ hardly matters) and the pixel gets the nearest palette colour within ``max_dista
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,7 +42,7 @@ def _chroma(rgb: np.ndarray) -> np.ndarray:
 
 def segment(
     image: np.ndarray,
-    names: list[str],
+    names: Sequence[str],
     max_distance: float = 0.25,
     min_brightness: int = 40,
 ) -> np.ndarray:
@@ -82,7 +83,7 @@ def find_marker(labels: np.ndarray, index: int, min_pixels: int) -> Marker:
     return Marker(position=(u, v), pixels=n, visible=n >= min_pixels)
 
 
-def find_markers(labels: np.ndarray, names: list[str], wanted: list[str],
+def find_markers(labels: np.ndarray, names: Sequence[str], wanted: list[str],
                  min_pixels: int) -> dict[str, Marker]:
     """:func:`find_marker` for each palette name in ``wanted``."""
     return {w: find_marker(labels, names.index(w), min_pixels) for w in wanted}

@@ -18,13 +18,11 @@ simulation is reported back, never raised, so the environment can truncate the e
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
-from . import render as _render  # noqa: F401  (selects MUJOCO_GL before mujoco is imported)
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
+import mujoco
+import numpy as np
 
 #: MuJoCo warnings that mean the simulation can no longer be trusted (all but the
 #: informational ones); their counters are cleared by ``mj_resetData`` at every reset.
@@ -127,7 +125,7 @@ class PickAndDrop:
         dt = m.opt.timestep
         n = 0
         problem = ""
-        for a, b in zip(waypoints[:-1], waypoints[1:]):
+        for a, b in itertools.pairwise(waypoints):
             k = max(p.min_phase_steps, int(np.ceil(np.linalg.norm(b - a) / (p.speed * dt))))
             for w in _smooth(k):
                 data.mocap_pos[self.mocap_id] = a + w * (b - a)

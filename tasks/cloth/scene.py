@@ -247,7 +247,7 @@ def _tshirt_mesh(view_size: float, nx_body: int, ny_body: int, n_sleeve: int):
     ys = np.linspace(hem_y, hem_y + bh, ny_body)
     dy = ys[1] - ys[0]
     # sleeve rows: the top rows of the body, as many as fit in sleeve_w
-    n_rows = max(2, int(round(lay["sleeve_w"] / dy)) + 1)
+    n_rows = max(2, round(lay["sleeve_w"] / dy) + 1)
     sleeve_rows = list(range(ny_body - n_rows, ny_body))
     index: dict[tuple[int, int], int] = {}
     pts: list[tuple[float, float]] = []

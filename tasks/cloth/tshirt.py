@@ -88,7 +88,7 @@ class TShirtEnv(ClothEnv):
 
     n_pick = 10
     n_drop = 20
-    label_names = ["table", "shirt_front", "shirt_back"] + [f"marker_{k}" for k in MARKERS]
+    label_names = ("table", "shirt_front", "shirt_back", *(f"marker_{k}" for k in MARKERS))
     DROP_U = (0.15, 0.325, 0.5, 0.675, 0.85)
     DROP_V = (0.208, 0.4, 0.6, 0.8)
     SLEEVE_TARGET = (0.5, 0.6)  # the demonstrator's sleeve drop when no hem marker is seen
