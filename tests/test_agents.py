@@ -22,7 +22,7 @@ CPU = torch.device("cpu")
 def make_cfg(*overrides: str):
     """The composed and validated config, as ``dpnlab train <overrides>`` would see it."""
     from hydra import compose, initialize_config_module
-    with initialize_config_module("conf", version_base=None):
+    with initialize_config_module("dpnlab_conf", version_base=None):
         dcfg = compose("config", overrides=["experiment=smoke", "device=cpu", "threads=1", *overrides])
     return validate(dcfg)
 
