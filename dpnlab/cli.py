@@ -159,6 +159,8 @@ def resolve_resume(cfg: Config, explicit: list[str]) -> tuple[Config, dict]:
 
         from dpnlab.tracking import default_uri
         uri = cfg.tracking.uri or default_uri()
+        if uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file():
+            raise ConfigError(f"resume: no MLflow run {target}: there is no store at {uri}")
         try:
             tags = MlflowClient(uri).get_run(target).data.tags
         except Exception:
@@ -385,9 +387,62 @@ train_app = hydra.main(version_base=None, config_path=_CONF, config_name="config
 demo_app = hydra.main(version_base=None, config_path=_CONF, config_name="config")(_demo_entry)
 
 
+def _one_line(text: str) -> str:
+    """Hydra's multi-line composition message as one line (dropping its stack-trace hint)."""
+    keep = [ln.strip().rstrip(".") for ln in str(text).splitlines()
+            if ln.strip() and not ln.strip().startswith(("full_key", "object_type", "Set the environment", "See http"))]
+    return "; ".join(keep)
+
+
+def preflight(overrides: list[str], multirun: bool = False) -> str | None:
+    """Parse and compose the overrides before Hydra runs, so that a bad override is one line.
+
+    Sweep overrides (``eta=0.1,1``) are checked with their first value. An unknown option of
+    a config group gets Hydra's message on one line, with the available options.
+    Returns the error line, or None.
+    """
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException, MissingConfigException
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(overrides)
+    except HydraException as err:
+        return _one_line(err)
+    first = []
+    for o in parsed:
+        key = o.get_key_element()
+        if key.startswith(("hydra.", "hydra/")) or key.lstrip("+~").startswith(("hydra.", "hydra/")):
+            continue   # launcher/sweeper settings: Hydra checks them itself
+        sweep = multirun and o.is_sweep_override()
+        first.append(f"{key}={next(iter(o.sweep_string_iterator()))}" if sweep else o.input_line)
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module="dpnlab_conf", version_base=None):
+            compose("config", overrides=first)
+    except MissingConfigException as err:   # unknown group option: one line, with the options
+        lines = [ln for ln in str(err).split("Config search path")[0].splitlines() if ln.strip()]
+        options = [ln.strip() for ln in lines if ln.startswith(("\t", " "))]
+        head = [ln.strip().rstrip(":") for ln in lines if not ln.startswith(("\t", " "))
+                and not ln.startswith(("Config search path", "Set the environment"))]
+        return "; ".join(head[:2]) + (f": {', '.join(options)}" if options else "")
+    except HydraException as err:
+        return _one_line(f"{err}\n{err.__cause__ or ''}")
+    finally:
+        GlobalHydra.instance().clear()
+    return None
+
+
 def _run_hydra(app, argv: list[str], job_name: str) -> int:
     global _job_started
     _job_started = False
+    flags = [a for a in argv if a in ("--multirun", "-m")]
+    if not any(a.startswith("-") and a not in ("--multirun", "-m") for a in argv):
+        problem = preflight([a for a in argv if a not in ("--multirun", "-m")], multirun=len(flags) > 0)
+        if problem:
+            print(f"dpnlab: error: {problem}", file=sys.stderr)
+            return 2
     flags = [a for a in argv if a in ("--multirun", "-m")]
     rest = [a for a in argv if a not in ("--multirun", "-m")]
     sys.argv = [f"dpnlab {job_name}", *flags, f"hydra.job.name={job_name}", *rest]

@@ -104,9 +104,11 @@ def test_unknown_group_option_lists_the_options(tmp_path, group, options):
     proc = run_cli(["train", *SMOKE, f"{group}=foo"], cwd=tmp_path)
     assert proc.returncode == 2, proc.stderr
     assert f"{group}/foo" in proc.stderr
-    listed = proc.stderr.split(f"Available options in '{group}':", 1)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("dpnlab: error: "), proc.stderr   # one line, with the options
+    listed = lines[0].split(f"Available options in '{group}': ", 1)
     assert len(listed) == 2, proc.stderr
-    names = {ln.strip() for ln in listed[1].splitlines() if ln.startswith("\t")}
+    names = {name.strip() for name in listed[1].split(",")}
     assert set(options) <= names, names
     assert "Traceback" not in proc.stderr
     assert run_count(tmp_path / "runs" / "mlflow.db") == 0
