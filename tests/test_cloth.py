@@ -58,6 +58,9 @@ def corner_to_corner(env):
     br = int(np.argmax(p[:, 0] - p[:, 1]))
     res = env.primitive(env.data, p[tl, :2].copy(), p[br, :2].copy())
     assert res.grasped_vertex == tl and not res.unstable
+    # no tunnelling: the dropped corner rests on the other layer, not on the table
+    # beneath it (a layer is 2 x radius = 8 mm thick)
+    assert env.data.flexvert_xpos[tl, 2] > env.data.flexvert_xpos[br, 2] + 0.004
     env._observe()
     return env._reward_terms(env._labels)
 
@@ -288,7 +291,7 @@ def test_unstable_simulation_truncates_cleanly(kwargs, corrupt, caplog, tmp_path
             assert obs.shape == (84, 84, 3) and np.isfinite(r)
             if trunc:
                 break
-    assert truncs[-1] is True and info["unstable"] is True
+    assert truncs[-1] is True and info["unstable"] is True and info["unstable_reason"]
     assert any("unstable" in rec.getMessage() for rec in caplog.records)
     # stepping on after the truncation does not crash either
     assert env.step(0)[3] is True

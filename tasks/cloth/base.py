@@ -67,7 +67,25 @@ def check_float(x: Any, name: str, lo: float, hi: float | None = None,
 
 
 class ClothEnv(gym.Env):
-    """Base class; see the module docstring. Not registered itself."""
+    """Base class; see the module docstring. Not registered itself.
+
+    Keyword arguments shared by both tasks (all optional; a bad value raises
+    ``ValueError("<name>: <what is wrong>")``):
+
+    * ``render_mode``: ``None`` or ``"rgb_array"`` (:meth:`render` then returns a
+      ``render_size`` frame); ``obs_size`` (84) and ``render_size`` (336): image sides, px;
+    * ``reward_source``: ``"image"`` (colour segmentation of the observation) or ``"state"``
+      (the same label image rasterised from vertex positions);
+    * ``perturbation`` in [0, 1]: random initial pose, up to 3 cm and 15 degrees times this
+      (0: the paper's hand-spread start);
+    * physics: ``friction`` (cloth, 0.8), ``table_friction`` (0.8), ``stiffness`` (Young's
+      modulus of the bending elasticity, 2e4 Pa), ``thickness`` (2 mm), ``elastic_damping``
+      (Rayleigh, 0.002 s), ``air_damping`` (per vertex dof, 5e-3 N s/m; calms contact
+      jitter), ``timestep`` (0.01 s), ``solver_iterations`` (CG, 20);
+    * the primitive: ``lift_height`` (0.12 m), ``gripper_speed`` (1.5 m/s), ``settle_steps``
+      (25) and ``settle_velocity`` (0.05 m/s);
+    * ``color_tolerance``: segmentation distance in normalised colour (0.25).
+    """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 2}
 
@@ -267,7 +285,7 @@ class ClothEnv(gym.Env):
             self._unstable = True
             logger.warning("%s: simulation unstable (%s); truncating the episode",
                            type(self).__name__, reason)
-            return self._obs, 0.0, False, True, self._info({}, unstable=True, reason=reason)
+            return self._obs, 0.0, False, True, self._info({}, unstable=True, unstable_reason=reason)
         obs = self._observe()
         reward, terms = self._reward_terms(self._labels)
         info = self._info(terms, grasped_vertex=res.grasped_vertex, sim_steps=res.steps)
