@@ -42,35 +42,44 @@ BUDGET = 16 * 5 * 30  # Table 2: I x M x T
 EPISODE = 30
 
 
+class _Timed:
+    """Wraps the env's pick-and-drop primitive to time each call; delegates the rest."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.last = 0.0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def __call__(self, *args, **kwargs):
+        t = time.perf_counter()
+        out = self.inner(*args, **kwargs)
+        self.last = time.perf_counter() - t
+        return out
+
+
 def time_actions(env, n: int, seed: int = 0) -> tuple[list[float], list[float], int]:
     """(primitive seconds, env.step seconds, unstable count) over ``n`` random actions,
     resetting every ``EPISODE`` steps like the training loop."""
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     prim, steps, unstable = [], [], 0
-    inner = env.primitive
-    last = {}
-
-    def timed(*a, **k):
-        t = time.perf_counter()
-        out = inner(*a, **k)
-        last["t"] = time.perf_counter() - t
-        return out
-
+    timed = _Timed(env.primitive)
     env.primitive = timed
     try:
         for i in range(n):
             if i and i % EPISODE == 0:
                 env.reset()
             t = time.perf_counter()
-            _, _, _, _trunc, info = env.step(int(rng.integers(env.action_space.n)))
+            _, _, _, _, info = env.step(int(rng.integers(env.action_space.n)))
             steps.append(time.perf_counter() - t)
-            prim.append(last.get("t", 0.0))
+            prim.append(timed.last)
             if info["unstable"]:
                 unstable += 1
                 env.reset()
     finally:
-        env.primitive = inner
+        env.primitive = timed.inner
     return prim, steps, unstable
 
 
