@@ -3,7 +3,8 @@ of the paper's handkerchief budget, on one core.
 
 Run: ``python bench/bench_cloth.py [--actions N] [--full]``. Random actions. Rows:
 
-* ``pick-and-drop``: the primitive alone (lift, carry, lower, release, settle), median;
+* ``pick-and-drop``: the primitive alone (lift, carry, lower, release, settle), median wall
+  time, and its CPU (process) time, which other jobs on the machine disturb less;
 * ``env.step``: the primitive plus the 84x84 render and the reward's segmentation, median;
 * ``render 84`` / ``render 336``: one frame (two-sided colouring + MuJoCo offscreen render);
 * ``renderer creation``: the first frame at a new size (one ``mujoco.Renderer``);
@@ -48,23 +49,25 @@ class _Timed:
     def __init__(self, inner):
         self.inner = inner
         self.last = 0.0
+        self.cpu = 0.0
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
 
     def __call__(self, *args, **kwargs):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = self.inner(*args, **kwargs)
         self.last = time.perf_counter() - t
+        self.cpu = time.process_time() - c
         return out
 
 
-def time_actions(env, n: int, seed: int = 0) -> tuple[list[float], list[float], int]:
-    """(primitive seconds, env.step seconds, unstable count) over ``n`` random actions,
-    resetting every ``EPISODE`` steps like the training loop."""
+def time_actions(env, n: int, seed: int = 0):
+    """(primitive wall seconds, env.step wall seconds, unstable count, primitive CPU
+    seconds) over ``n`` random actions, resetting every ``EPISODE`` steps like the loop."""
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
-    prim, steps, unstable = [], [], 0
+    prim, steps, unstable, cpu = [], [], 0, []
     timed = _Timed(env.primitive)
     env.primitive = timed
     try:
@@ -75,12 +78,13 @@ def time_actions(env, n: int, seed: int = 0) -> tuple[list[float], list[float], 
             _, _, _, _, info = env.step(int(rng.integers(env.action_space.n)))
             steps.append(time.perf_counter() - t)
             prim.append(timed.last)
+            cpu.append(timed.cpu)
             if info["unstable"]:
                 unstable += 1
                 env.reset()
     finally:
         env.primitive = timed.inner
-    return prim, steps, unstable
+    return prim, steps, unstable, cpu
 
 
 def time_render(env, size: int, n: int = 30) -> tuple[float, float]:
@@ -109,11 +113,13 @@ def main() -> None:
     step_means = {}
     for name, cls in (("handkerchief", HandkerchiefEnv), ("tshirt", TShirtEnv)):
         env = cls()
-        prim, steps, unstable = time_actions(env, args.actions)
+        prim, steps, unstable, cpu = time_actions(env, args.actions)
         step_means[name] = float(np.mean(steps))
         ok = "ok" if np.median(prim) <= TARGET_S else f"over the {TARGET_S} s target"
         rows.append((name, "pick-and-drop", np.median(prim), np.percentile(prim, 90),
                      f"{ok}; unstable: {unstable}"))
+        rows.append((name, "pick-and-drop (CPU)", np.median(cpu), np.percentile(cpu, 90),
+                     "process time: less sensitive to other load"))
         rows.append((name, "env.step", np.median(steps), np.percentile(steps, 90),
                      "incl. render + reward"))
         for size in (env.obs_size, env.render_size):
@@ -129,7 +135,7 @@ def main() -> None:
     if args.full:
         env = HandkerchiefEnv()
         t = time.perf_counter()
-        _, steps, unstable = time_actions(env, BUDGET)
+        _, steps, unstable, _ = time_actions(env, BUDGET)
         wall = time.perf_counter() - t
         env.close()
         print(f"handkerchief budget: {BUDGET} steps (16 x 5 x 30), random policy: "
