@@ -413,7 +413,7 @@ def preflight(overrides: list[str], multirun: bool = False) -> str | None:
     first = []
     for o in parsed:
         key = o.get_key_element()
-        if key.startswith(("hydra.", "hydra/")) or key.lstrip("+~").startswith(("hydra.", "hydra/")):
+        if key.lstrip("+~").startswith(("hydra.", "hydra/")) and key != "hydra.searchpath":
             continue   # launcher/sweeper settings: Hydra checks them itself
         sweep = multirun and o.is_sweep_override()
         first.append(f"{key}={next(iter(o.sweep_string_iterator()))}" if sweep else o.input_line)
