@@ -31,7 +31,7 @@ USAGE = """usage: dpnlab <command> [hydra overrides...]
 commands:
   train   one run            dpnlab train task=reacher algo=ddpn task.n_dof=15 seed=1
   sweep   Hydra multirun     dpnlab sweep eta=0.01,0.1,1 seed=0,1,2 algo=dpn,ddpn [hydra/launcher=joblib]
-  demo    record demos       dpnlab demo task=reacher learn.demo_samples=300 [demo.mode=human] [demo.out=FILE]
+  demo    record demos       dpnlab demo task=handkerchief [mode=human] [out=FILE] [learn.demo_samples=300]
   ui      MLflow UI          dpnlab ui [--port 5000] [--uri sqlite:///...]
 
 options of the Hydra commands: --cfg job (print the config), --help (Hydra's help), -m/--multirun
@@ -362,7 +362,6 @@ def ui(argv: list[str]) -> int:
     """The MLflow UI on 127.0.0.1 against the dpnlab store: one worker, job execution off
     (the defaults start 4 workers and a job runner: ≈3 GB on a laptop)."""
     import argparse
-    import subprocess
 
     from dpnlab.tracking import default_uri, runs_root
     p = argparse.ArgumentParser(prog="dpnlab ui")
@@ -375,10 +374,7 @@ def ui(argv: list[str]) -> int:
     cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", a.host,
            "--port", str(a.port), "--workers", "1", "--default-artifact-root", (runs_root() / "artifacts").as_uri()]
     print(f"MLflow UI on http://{a.host}:{a.port}  (store {uri})", flush=True)
-    try:
-        return subprocess.call(cmd, env=env)
-    except KeyboardInterrupt:
-        return 0
+    os.execve(sys.executable, cmd, env)   # become the server: signals reach it (and its workers) directly
 
 
 # ---------------------------------------------------------------------------------- dispatch
@@ -478,7 +474,8 @@ def main(argv: list[str] | None = None) -> int:
         SweepSummary.failed = 0
         code = _run_hydra(train_app, ["--multirun", *rest], "sweep")
         return code or (1 if SweepSummary.failed else 0)
-    if cmd == "demo":
+    if cmd == "demo":   # `mode=human` and `out=FILE` are short for demo.mode / demo.out
+        rest = [f"demo.{a}" if a.split("=", 1)[0] in ("mode", "out") else a for a in rest]
         return _run_hydra(demo_app, rest, "demo")
     if cmd == "ui":
         return ui(rest)
