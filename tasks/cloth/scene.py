@@ -14,8 +14,8 @@ continuum bending elasticity, self-collision on so that folded layers stack inst
 passing through each other, shadows off (offscreen rendering on llvmpipe is much faster).
 
 Colours are per triangle: every flex element has a material, and
-:func:`tasks.cloth.base.ClothEnv` switches each triangle between its *front* and *back*
-material before every render by which side faces the camera, so both faces of the cloth show
+:class:`tasks.cloth.render.ClothRenderer` switches each triangle between its *front* and
+*back* material before every render by which side faces the camera, so both faces of the cloth show
 their own colour, also in folded layers. The materials are emissive and the lights dim so
 that colours are nearly independent of shading, which keeps colour segmentation simple.
 """
@@ -309,9 +309,9 @@ def tshirt_scene(
 ) -> SceneSpec:
     """A flat T-shirt (body + two sleeves, one sheet), neck up in the image (world +y), hem
     down, with four colour markers: the triangles touching each sleeve's outer end and each
-    hem corner. ``marker_faces="front"`` paints them on the face that is up at start only
-    (like stickers: a marker disappears when its part of the shirt is folded over),
-    ``"both"`` on both faces."""
+    hem corner. ``marker_faces="both"`` paints them on both faces; ``"front"`` on the face
+    that is up at the start only (like stickers: a marker disappears when its part of the
+    shirt is turned over)."""
     xy, elems, marker_v = _tshirt_mesh(view_size, body_vertices[0], body_vertices[1], sleeve_vertices)
     pts = np.column_stack([xy, np.full(len(xy), radius)])
     front = ["shirt_front"] * len(elems)
