@@ -351,7 +351,10 @@ def _demo_entry(dcfg: DictConfig) -> None:
     n = cfg.learn.demo_samples
     out = Path(cfg.demo.out) if cfg.demo.out else runs_root() / "demos" / f"{cfg.task.name}-{cfg.demo.mode}-L{n}.npz"
     chooser = demos.scripted_chooser if cfg.demo.mode == "scripted" else demos.human_chooser
-    batch = demos.record(env, n, cfg.learn.steps, cfg.seed, chooser)
+    try:
+        batch = demos.record(env, n, cfg.learn.steps, cfg.seed, chooser)
+    except DemoError as err:
+        _fail(str(err))
     demos.save(out, batch, meta)
     print(f"{len(batch)} transitions, mean reward/step {float(batch.rewards.mean()):+.4f} -> {out}\n"
           f"  use them: dpnlab train task={cfg.task.name} init=demo init.demo_file={out}")

@@ -57,11 +57,11 @@ def human_chooser(env: gym.Env, rng: np.random.Generator, view: Path | None = No
     if os.environ.get("DISPLAY"):
         plt.figure("dpnlab demo"); plt.clf(); plt.imshow(img); plt.axis("off"); plt.pause(0.01)
     n = u.action_space.n
-    two_part = hasattr(u, "action_index")
+    two_part = hasattr(u, "render_grid")   # pick-and-drop tasks: two numbers from the drawn grids
     prompt = (f"[view: {view}] pick and drop numbers (e.g. '2 5'), or an action 0..{n - 1} with 'a N': "
               if two_part else f"[view: {view}] action 0..{n - 1}: ")
     while True:
-        text = input(prompt).strip()
+        text = input(prompt).strip()   # EOF / Ctrl-C end the recording (see record)
         try:
             parts = text.split()
             if two_part and len(parts) == 2 and parts[0] != "a":
@@ -86,7 +86,13 @@ def record(env: gym.Env, n_samples: int, steps: int, seed: int, chooser: Chooser
         obs, _ = env.reset(seed=int(np.random.SeedSequence([seed, 7, episode]).generate_state(1)[0]))
         episode += 1
         for _ in range(steps):
-            a = chooser(env, rng)
+            try:
+                a = chooser(env, rng)
+            except (EOFError, KeyboardInterrupt):   # a person stops early: keep what was recorded
+                if not rows["actions"]:
+                    raise DemoError("demo recording stopped before any transition was recorded") from None
+                print(f"\nstopped: keeping the {len(rows['actions'])} transitions recorded so far")
+                return _to_batch(rows)
             nobs, r, term, trunc, _ = env.step(a)
             for k, v in zip(KEYS, (obs, a, r, nobs, term)):
                 rows[k].append(v)
@@ -95,6 +101,10 @@ def record(env: gym.Env, n_samples: int, steps: int, seed: int, chooser: Chooser
             obs = nobs
             if term or trunc or len(rows["actions"]) >= n_samples:
                 break
+    return _to_batch(rows)
+
+
+def _to_batch(rows: dict[str, list]) -> Batch:
     return Batch(torch.from_numpy(np.stack(rows["obs"]).astype(np.uint8)),
                  torch.tensor(rows["actions"], dtype=torch.long),
                  torch.tensor(rows["rewards"], dtype=torch.float32),
