@@ -266,9 +266,12 @@ def _train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
     if not multirun:
         from dpnlab import console
         console.print_run_summary(summary)
-        console.console.print(f"MLflow run {summary['run_id']} in experiment '{summary['experiment']}' "
-                              f"at {summary['tracking_uri']}\n  open the UI: dpnlab ui   (or: mlflow ui "
-                              f"--backend-store-uri {summary['tracking_uri']} --workers 1)")
+        uri = summary.get("tracking_uri", "")
+        where = (f"\n  open the UI: dpnlab ui   (or: mlflow ui --backend-store-uri {uri} --workers 1)"
+                 if uri.startswith("sqlite:") else f"\n  see it at {uri}")
+        if "run_id" in summary and "experiment" in summary:
+            console.console.print(f"MLflow run {summary['run_id']} in experiment '{summary['experiment']}' "
+                                  f"at {uri}{where}")
     else:
         out = _output_dir()
         out.mkdir(parents=True, exist_ok=True)
