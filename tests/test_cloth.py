@@ -368,3 +368,47 @@ def test_tshirt_demonstrator_folds_the_sleeves_in():
         gains.append(best - start)
         env.close()
     assert np.mean(gains) > 0.5
+
+
+def _shirt_mean_reward(policy, seed, steps=8):
+    """Mean step reward of one t-shirt episode (T = 8 as in Table 3) under ``policy``."""
+    env = TShirtEnv()
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    total = 0.0
+    for _ in range(steps):
+        if policy == "random":
+            a = int(rng.integers(env.action_space.n))
+        elif policy == "demo":
+            a = env.demo_action(rng)
+        else:
+            a = env.expert_action()
+        total += env.step(a)[1]
+    env.close()
+    return total / steps
+
+
+def test_tshirt_expert_folds_sleeves_then_hem(shirt):
+    # the expert's first three actions: both sleeve ends onto the body, then the hem's middle
+    # up over them; the finished fold keeps its hem reward although the sleeves are covered
+    _, info0 = shirt.reset(seed=0)
+    infos = []
+    for _ in range(3):
+        _, r, _, trunc, info = shirt.step(shirt.expert_action())
+        assert not trunc
+        infos.append(info)
+    assert infos[1]["sleeve_term"] > info0["sleeve_term"] + 0.7  # sleeves in
+    assert infos[1]["hem_term"] == pytest.approx(0.0, abs=0.05)  # hem not yet moved
+    assert infos[2]["hem_term"] > 0.7  # hem folded up
+    assert not (infos[2]["sleeve_r_visible"] and infos[2]["sleeve_l_visible"])
+    assert infos[2]["shirt_reward"] > 0.3
+
+
+@pytest.mark.slow
+def test_tshirt_random_below_demo_below_expert():
+    # measured (seeds 0-7): random -0.42, demo -0.20, expert +0.26 per step; seeds 0-3 here
+    seeds = range(4)
+    rand = np.mean([_shirt_mean_reward("random", s) for s in seeds])
+    demo = np.mean([_shirt_mean_reward("demo", s) for s in seeds])
+    expert = _shirt_mean_reward("expert", 0)  # deterministic from the (unperturbed) start
+    assert rand + 0.15 < demo < expert - 0.15

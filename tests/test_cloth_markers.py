@@ -115,12 +115,39 @@ def test_shirt_reward_hidden_markers():
     # hem folded over (hem markers hidden): sleeve term 1, no hem term
     assert shirt_reward(_markers(sleeve_r=(0.5, 0.5)))[0] == pytest.approx(1.0)
     assert shirt_reward(_markers())[0] == pytest.approx(1.0)
-    # both sleeves folded under, hem visible: sleeve term 0 and hem term only with sleeves
-    assert shirt_reward(_markers(hem_r=(0.675, 0.5), hem_l=(0.325, 0.5)))[0] == pytest.approx(0.0)
     # one sleeve hidden: only the visible one counts; c is the mean of the visible hems
     mk = _markers(sleeve_l=(0.2, 0.3), hem_l=(0.325, 0.8))
     # c = (0.325, 0.8): |(0.2,0.3)-c| = 0.125 + 0.5 = 0.625; hem_l at init: +0
     assert shirt_reward(mk)[0] == pytest.approx(-0.625)
+
+
+def test_shirt_reward_finished_fold_keeps_the_hem_term():
+    # sleeves folded in and covered by the hem folded up over them: a hidden sleeve counts
+    # as folded (sleeve term 0) and the hem term is added although no sleeve is seen
+    mk = _markers(hem_r=(0.675, 0.5), hem_l=(0.325, 0.5))
+    # hem halfway up: 0.592 - 0.292 = 0.3 each
+    r, t = shirt_reward(mk)
+    assert t["sleeve_term"] == pytest.approx(0.0)
+    assert t["hem_term"] == pytest.approx(0.6)
+    assert r == pytest.approx(0.6)
+    # hem corners at (0.65, 0.25) and (0.35, 0.22): |hem - target| = 0.025 + 0.042 = 0.067
+    # and 0.025 + 0.012 = 0.037 -> hem term 0.592 - 0.067 + 0.592 - 0.037 = 1.08
+    r, t = shirt_reward(_markers(hem_r=(0.65, 0.25), hem_l=(0.35, 0.22)))
+    assert r == pytest.approx(1.08) and t["sleeve_term"] == 0.0
+    # the perfect fold is the best the reward gives: 2 x 0.592 = 1.184 (> 1, the hidden-hem value)
+    assert shirt_reward(_markers(hem_r=(0.675, 0.208), hem_l=(0.325, 0.208)))[0] == \
+        pytest.approx(1.184)
+    # the order of the stages: flat -1.8 < sleeves in -0.3 < hem folded over them 1.08
+    flat = shirt_reward(_markers(sleeve_r=(0.9, 0.3), sleeve_l=(0.1, 0.3), hem_r=(0.675, 0.8),
+                                 hem_l=(0.325, 0.8)))[0]
+    sleeves_in = shirt_reward(_markers(sleeve_r=(0.55, 0.7), sleeve_l=(0.45, 0.7),
+                                       hem_r=(0.675, 0.8), hem_l=(0.325, 0.8)))[0]
+    # sleeves in: c = (0.5, 0.8), 0.05 + 0.1 = 0.15 each -> -0.3; hem at init: 0
+    assert flat == pytest.approx(-1.8) and sleeves_in == pytest.approx(-0.3)
+    # one sleeve still showing beside the folded hem: c = (0.5, 0.235),
+    # |(0.7, 0.45) - c| = 0.2 + 0.215 = 0.415 -> 1.08 - 0.415 = 0.665
+    mk = _markers(sleeve_r=(0.7, 0.45), hem_r=(0.65, 0.25), hem_l=(0.35, 0.22))
+    assert shirt_reward(mk)[0] == pytest.approx(0.665)
 
 
 def test_tshirt_reward_from_a_handmade_image():
@@ -153,6 +180,21 @@ def test_tshirt_reward_from_a_handmade_image():
     found = find_markers(lab, env_names, [f"marker_{k}" for k in
                                           ("sleeve_r", "sleeve_l", "hem_r", "hem_l")], 3)
     assert shirt_reward({k[len("marker_"):]: v for k, v in found.items()})[0] == 1.0
+    # the finished fold as an image: sleeves covered (painted over), hem markers near the
+    # top: 4x4 patches centred at u = 56/84, 28/84, v = 18/84
+    img = blank()
+    paint(img, "shirt_front", 17, 40, 27, 57)
+    paint(img, "marker_hem_r", 16, 20, 54, 58)
+    paint(img, "marker_hem_l", 16, 20, 26, 30)
+    lab = segment(img, env_names)
+    found = find_markers(lab, env_names, [f"marker_{k}" for k in
+                                          ("sleeve_r", "sleeve_l", "hem_r", "hem_l")], 3)
+    r, t = shirt_reward({k[len("marker_"):]: v for k, v in found.items()})
+    hr = abs(56 / 84 - 0.675) + abs(18 / 84 - 0.208)
+    hl = abs(28 / 84 - 0.325) + abs(18 / 84 - 0.208)
+    assert t["sleeve_term"] == 0.0
+    assert r == pytest.approx((0.592 - hr) + (0.592 - hl))
+    assert r > 1.1
 
 
 def test_rasterize_square_and_occlusion():

@@ -48,24 +48,32 @@ def _l1(a, b) -> float:
 
 
 def shirt_reward(markers: Mapping[str, Marker]) -> tuple[float, dict]:
-    """The t-shirt reward: Algorithm 3 of the paper as DESIGN.md reads it (**ours**).
+    """The t-shirt reward: Algorithm 3 of the paper as we read it (**ours**; see below for
+    where it departs from DESIGN.md's first reading).
 
     ``markers`` maps ``sleeve_r, sleeve_l, hem_r, hem_l`` to objects with ``position``
     (u, v) in normalised image coordinates and ``visible`` (bool). Returns the reward and its
     terms. With ``|.|`` the L1 norm:
 
-    * **sleeve term** — if a hem marker is visible: ``c`` = mean position of the visible hem
-      markers and the term is ``-sum(|sleeve - c|)`` over the *visible* sleeve markers (a
-      sleeve marker that cannot be seen is folded under and counts 0: the paper's listing
-      leaves that case open); if no hem marker is visible (the hem is folded over) the
-      term is ``1``.
-    * **hem term** — if a sleeve marker is visible: ``sum(|InitHem - TargetHem| -
-      |hem - TargetHem|)`` over the visible hem markers (0 for a hidden one); else 0.
+    * **sleeve term** -- if a hem marker is visible: ``c`` = mean position of the visible hem
+      markers and the term is ``-sum(|sleeve - c|)`` over the *visible* sleeve markers; a
+      sleeve marker that cannot be seen has been folded in and covered and counts 0, its best
+      value (the paper's listing leaves that case open). If no hem marker is visible (the hem
+      is folded over) the term is ``1``, as in the listing.
+    * **hem term** -- ``sum(|InitHem - TargetHem| - |hem - TargetHem|)`` over the visible hem
+      markers (0 for a hidden one), 0 ... 2 x 0.592 as the hem corners move from their start
+      to their targets.
 
-    reward = sleeve term + hem term. At the flat start it is about -1.6 (sleeves far from
-    the hem centre); bringing the sleeve ends to the hem centre raises it towards 0, moving
-    the hem markers up towards their targets adds up to 2 x 0.592 while a sleeve marker is
-    still in view, and covering the hem markers entirely gives 1.
+    reward = sleeve term + hem term.
+
+    The listing adds the hem term only ``if Detect sleeve marker``. Taken literally, the
+    finished fold -- sleeves folded onto the body, then the hem folded up over them, which
+    hides the sleeve markers -- would lose its hem reward and score 0, less than a
+    half-done fold. We read a hidden sleeve marker as that sleeve's goal achieved (folded in),
+    as the sleeve term already does, so the condition "the sleeve is seen, or it is folded in
+    and covered" holds for every sleeve and the hem term is always added. Values: flat start
+    about -1.6; sleeves on the body centre about -0.4; the finished fold (sleeves hidden,
+    hem corners at their targets) up to 1.18, the most the reward gives.
     """
     hems = [k for k in HEMS if markers[k].visible]
     sleeves = [k for k in SLEEVES if markers[k].visible]
@@ -74,10 +82,8 @@ def shirt_reward(markers: Mapping[str, Marker]) -> tuple[float, dict]:
         sleeve_term = -sum(_l1(markers[s].position, c) for s in sleeves)
     else:
         sleeve_term = 1.0
-    hem_term = 0.0
-    if sleeves:
-        hem_term = sum(_l1(INIT_HEM[k], TARGET_HEM[k]) - _l1(markers[k].position, TARGET_HEM[k])
-                       for k in hems)
+    hem_term = sum(_l1(INIT_HEM[k], TARGET_HEM[k]) - _l1(markers[k].position, TARGET_HEM[k])
+                   for k in hems)
     return float(sleeve_term + hem_term), {"sleeve_term": float(sleeve_term),
                                            "hem_term": float(hem_term)}
 
@@ -104,7 +110,7 @@ class TShirtEnv(ClothEnv):
         marker_faces: str = "both",
         marker_min_pixels: int = 3,
         pick_inset: float = 0.05,
-        demo_noise: float = 0.3,
+        demo_noise: float = 0.2,
         **kwargs,
     ):
         self.view_size = check_float(view_size, "view_size", 0.05, 5.0)
@@ -166,15 +172,86 @@ class TShirtEnv(ClothEnv):
             terms[f"{k}_visible"] = m.visible
         return r, terms
 
-    # ------------------------------------------------------------------ demonstrator
+    # ------------------------------------------------------------------ scripted policies
+    #: the hem counts as folded up once the mean v of its visible markers is above this
+    HEM_FOLDED_V = 0.5
+    #: the expert re-places a folded hem corner farther than this (L1) from its target
+    EXPERT_HEM_TOL = 0.06
+    #: the demonstrator leaves a sleeve end this close (L1) to the hem centre alone
+    DEMO_SLEEVE_TOL = 0.2
+    #: the demonstrator drops at one of the 2nd-4th nearest drop points this often
+    DEMO_JITTER = 0.25
+    #: the expert drops the sleeve ends this far (v) above the hem centre
+    EXPERT_SLEEVE_UP = 0.2
+
+    def _nearest_pick(self, picks: np.ndarray, uv) -> int:
+        return int(np.argmin(((picks - np.asarray(uv)) ** 2).sum(-1)))
+
+    def _nearest_drop(self, uv) -> int:
+        return int(np.argmin(((self.drop_points() - np.asarray(uv)) ** 2).sum(-1)))
+
+    def _smallest_move(self, picks: np.ndarray) -> int:
+        dist = ((picks[:, None, :] - self.drop_points()[None, :, :]) ** 2).sum(-1)
+        p, d = np.unravel_index(int(np.argmin(dist)), dist.shape)
+        return self.action_index(int(p), int(d))
+
+    def expert_action(self) -> int:
+        """A good scripted policy (the reference the demonstrator is worse than), driven
+        by the markers in the current image:
+
+        1. while the hem is down (mean v of the visible hem markers below
+           :attr:`HEM_FOLDED_V` in the image) and a sleeve marker is visible: pick the point
+           nearest that sleeve's end (the one farther from the body centre first) and drop it
+           on the body centre, 0.2 above the hem centre;
+        2. then, while the hem is down: pick the bottom middle pick point (the hem's middle)
+           and drop it at the table point above it at v = 0.208 (the hem targets' row),
+           which folds the lower half of the shirt up over the sleeves;
+        3. once folded: re-place the hem corner farthest from its TargetHem if it is more
+           than :attr:`EXPERT_HEM_TOL` off; otherwise make the smallest move there is.
+        """
+        if self._labels is None:
+            return 0
+        mk = self.markers()
+        picks = self.pick_points()
+        hems = [k for k in HEMS if mk[k].visible]
+        sleeves = [k for k in SLEEVES if mk[k].visible]
+        hem_c = (np.mean([mk[h].position for h in hems], axis=0) if hems
+                 else np.asarray(INIT_HEM["hem_r"]) / 2 + np.asarray(INIT_HEM["hem_l"]) / 2)
+        hem_down = bool(hems) and hem_c[1] > self.HEM_FOLDED_V
+        if hem_down:
+            body_c = hem_c - np.array([0.0, self.EXPERT_SLEEVE_UP])
+            if sleeves:
+                k = max(sleeves, key=lambda s: _l1(mk[s].position, body_c))
+                if _l1(mk[k].position, body_c) > 0.15:
+                    p = self._nearest_pick(picks, mk[k].position)
+                    return self.action_index(p, self._nearest_drop(body_c))
+            return self.action_index(7, self._nearest_drop((hem_c[0], TARGET_HEM["hem_r"][1])))
+        if sleeves and hems:  # a sleeve end sticking out of the fold: onto the hem centre
+            k = max(sleeves, key=lambda s: _l1(mk[s].position, hem_c))
+            if _l1(mk[k].position, hem_c) > 0.15:
+                p = self._nearest_pick(picks, mk[k].position)
+                return self.action_index(p, self._nearest_drop(hem_c))
+        err = {h: _l1(mk[h].position, TARGET_HEM[h]) for h in hems}
+        if err:
+            h = max(err, key=err.get)
+            if err[h] > self.EXPERT_HEM_TOL:
+                p = self._nearest_pick(picks, mk[h].position)
+                return self.action_index(p, self._nearest_drop(TARGET_HEM[h]))
+        return self._smallest_move(picks)
+
     def demo_action(self, rng: np.random.Generator) -> int:
-        """Noisy heuristic following the paper's order (sleeves, then hem): with
-        probability ``demo_noise`` a random action; otherwise, while a sleeve marker is
-        visible, pick the pick point nearest it and drop it near the hem's centre;
-        then, while a hem marker is visible, pick the point nearest it and drop it near its
-        target (Algorithm 3's TargetHem); with no marker left it makes the smallest move it
-        can (pick and drop points closest together). Drop points are jittered to a
-        neighbour half the time, so it is far from optimal."""
+        """Scripted *non-expert* demonstrator: a noisy heuristic in the paper's order
+        (sleeves, then hem). With probability ``demo_noise`` (0.2) a random action;
+        otherwise, while the hem is down and a visible sleeve end is more than
+        :attr:`DEMO_SLEEVE_TOL` from the body centre (0.2 above the hem centre), pick the
+        point nearest a (random) such sleeve end and drop it near the body centre; then, while
+        a hem corner is more than :attr:`EXPERT_HEM_TOL` from its TargetHem, pick the point
+        nearest a (random) such corner and drop it near its target, one corner at a time
+        (which drags the shirt about and leaves the sleeves showing, unlike the expert's
+        single fold of the hem's middle); otherwise the smallest move. With probability
+        :attr:`DEMO_JITTER` the drop is one of the 2nd-4th nearest points instead. Over
+        T = 8 it averages about -0.2 per step, between random (about -0.4) and
+        :meth:`expert_action` (about +0.26)."""
         n = self.action_space.n
         if rng.random() < self.demo_noise or self._labels is None:
             return int(rng.integers(n))
@@ -183,19 +260,21 @@ class TShirtEnv(ClothEnv):
         drops = self.drop_points()
         sleeves = [k for k in SLEEVES if mk[k].visible]
         hems = [k for k in HEMS if mk[k].visible]
-        if sleeves:
+        hem_c = np.mean([mk[h].position for h in hems], axis=0) if hems else None
+        body_c = (hem_c - np.array([0.0, self.EXPERT_SLEEVE_UP]) if hem_c is not None
+                  else np.asarray(self.SLEEVE_TARGET))
+        # sleeve ends already near the body centre are done
+        sleeves = [k for k in sleeves if _l1(mk[k].position, body_c) > self.DEMO_SLEEVE_TOL]
+        far = [h for h in hems if _l1(mk[h].position, TARGET_HEM[h]) > self.EXPERT_HEM_TOL]
+        if sleeves and (hem_c is None or hem_c[1] > self.HEM_FOLDED_V):
             k = sleeves[int(rng.integers(len(sleeves)))]
-            # towards the hem centre, which the sleeve term measures against
-            target = (np.mean([mk[h].position for h in hems], axis=0) if hems
-                      else np.asarray(self.SLEEVE_TARGET))
-        elif hems:
-            k = hems[int(rng.integers(len(hems)))]
+            target = body_c
+        elif far:
+            k = far[int(rng.integers(len(far)))]
             target = np.asarray(TARGET_HEM[k])
         else:
-            dist = ((picks[:, None, :] - drops[None, :, :]) ** 2).sum(-1)
-            p, d = np.unravel_index(int(np.argmin(dist)), dist.shape)
-            return self.action_index(int(p), int(d))
-        p = int(np.argmin(((picks - np.asarray(mk[k].position)) ** 2).sum(-1)))
+            return self._smallest_move(picks)
+        p = self._nearest_pick(picks, mk[k].position)
         order = np.argsort(((drops - target) ** 2).sum(-1))
-        d = int(order[0] if rng.random() < 0.5 else order[int(rng.integers(1, 4))])
+        d = int(order[0] if rng.random() >= self.DEMO_JITTER else order[int(rng.integers(1, 4))])
         return self.action_index(p, d)
