@@ -5,6 +5,8 @@ Run: ``python bench/bench_cloth.py [--actions N] [--full]``. Random actions. Row
 
 * ``pick-and-drop``: the primitive alone (lift, carry, lower, release, settle), median wall
   time, and its CPU (process) time, which other jobs on the machine disturb less;
+* ``sim steps / action``: simulation steps per pick-and-drop, the settle phase's share and
+  how often it ended by the velocity criterion (``settle_velocity``) before its limit;
 * ``env.step``: the primitive plus the 84x84 render and the reward's segmentation, median;
 * ``render 84`` / ``render 336``: one frame (two-sided colouring + MuJoCo offscreen render);
 * ``renderer creation``: the first frame at a new size (one ``mujoco.Renderer``);
@@ -50,6 +52,7 @@ class _Timed:
         self.inner = inner
         self.last = 0.0
         self.cpu = 0.0
+        self.results = []
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
@@ -59,12 +62,14 @@ class _Timed:
         out = self.inner(*args, **kwargs)
         self.last = time.perf_counter() - t
         self.cpu = time.process_time() - c
+        self.results.append(out)
         return out
 
 
-def time_actions(env, n: int, seed: int = 0):
+def time_actions(env, n: int, seed: int = 0, results: list | None = None):
     """(primitive wall seconds, env.step wall seconds, unstable count, primitive CPU
-    seconds) over ``n`` random actions, resetting every ``EPISODE`` steps like the loop."""
+    seconds) over ``n`` random actions, resetting every ``EPISODE`` steps like the loop;
+    the primitive's results (sim steps, settle steps) are appended to ``results``."""
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     prim, steps, unstable, cpu = [], [], 0, []
@@ -84,6 +89,8 @@ def time_actions(env, n: int, seed: int = 0):
                 env.reset()
     finally:
         env.primitive = timed.inner
+    if results is not None:
+        results.extend(timed.results)
     return prim, steps, unstable, cpu
 
 
@@ -113,8 +120,17 @@ def main() -> None:
     step_means = {}
     for name, cls in (("handkerchief", HandkerchiefEnv), ("tshirt", TShirtEnv)):
         env = cls()
-        prim, steps, unstable, cpu = time_actions(env, args.actions)
+        res = []
+        prim, steps, unstable, cpu = time_actions(env, args.actions, results=res)
         step_means[name] = float(np.mean(steps))
+        sim = [r.steps for r in res]
+        settle = [r.settle_steps for r in res]
+        early = np.mean([r.settled for r in res])
+        rows.append((name, "sim steps / action", None, None,
+                     f"median {np.median(sim):.0f} (p90 {np.percentile(sim, 90):.0f}), of which "
+                     f"settle {np.median(settle):.0f} of at most "
+                     f"{env.primitive_params.settle_steps}; settled before the limit: "
+                     f"{100 * early:.0f}%"))
         ok = "ok" if np.median(prim) <= TARGET_S else f"over the {TARGET_S} s target"
         rows.append((name, "pick-and-drop", np.median(prim), np.percentile(prim, 90),
                      f"{ok}; unstable: {unstable}"))
@@ -129,7 +145,10 @@ def main() -> None:
         env.close()
     for r in rows:
         p90 = f"{r[3]:.3f} s" if r[3] is not None else ""
-        val = f"{r[2]:.3f} s" if r[2] >= 0.01 else f"{r[2] * 1000:.2f} ms"
+        if r[2] is None:
+            val = ""
+        else:
+            val = f"{r[2]:.3f} s" if r[2] >= 0.01 else f"{r[2] * 1000:.2f} ms"
         print(f"{r[0]:<13} {r[1]:<22} {val:>10} {p90:>10}  {r[4]}")
 
     if args.full:

@@ -57,6 +57,8 @@ class PrimitiveResult:
     steps: int
     unstable: bool
     reason: str = ""
+    settle_steps: int = 0  # steps run after the release
+    settled: bool = False  # the settle phase ended by the velocity criterion, not the limit
 
 
 def _smooth(n: int) -> np.ndarray:
@@ -138,16 +140,20 @@ class PickAndDrop:
         # release and settle
         data.eq_active[self.eq_id] = 0
         data.mocap_pos[self.mocap_id] = self.park
+        n_settle, settled = 0, False
         if not problem:
             for i in range(p.settle_steps):
                 problem = self._step(data, n)
                 n += 1
+                n_settle += 1
                 if problem:
                     break
                 if i % 5 == 4:
                     vel = np.abs(data.qvel).max()
                     if vel < p.settle_velocity:
+                        settled = True
                         break
         if not problem:
             problem = self.stability_problem(data)
-        return PrimitiveResult(grasped_vertex=v, steps=n, unstable=bool(problem), reason=problem)
+        return PrimitiveResult(grasped_vertex=v, steps=n, unstable=bool(problem), reason=problem,
+                               settle_steps=n_settle, settled=settled)
