@@ -126,11 +126,11 @@ def main() -> None:
         sim = [r.steps for r in res]
         settle = [r.settle_steps for r in res]
         early = np.mean([r.settled for r in res])
-        rows.append((name, "sim steps / action", None, None,
-                     f"median {np.median(sim):.0f} (p90 {np.percentile(sim, 90):.0f}), of which "
-                     f"settle {np.median(settle):.0f} of at most "
-                     f"{env.primitive_params.settle_steps}; settled before the limit: "
-                     f"{100 * early:.0f}%"))
+        note = (f"median {np.median(sim):.0f} (p90 {np.percentile(sim, 90):.0f}), of which "
+                f"settle {np.median(settle):.0f} of at most "
+                f"{env.primitive_params.settle_steps}; settled before the limit: "
+                f"{100 * early:.0f}%")
+        rows.append((name, "sim steps / action", None, None, note))
         ok = "ok" if np.median(prim) <= TARGET_S else f"over the {TARGET_S} s target"
         rows.append((name, "pick-and-drop", np.median(prim), np.percentile(prim, 90),
                      f"{ok}; unstable: {unstable}"))

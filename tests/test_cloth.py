@@ -394,7 +394,7 @@ def test_tshirt_expert_folds_sleeves_then_hem(shirt):
     _, info0 = shirt.reset(seed=0)
     infos = []
     for _ in range(3):
-        _, r, _, trunc, info = shirt.step(shirt.expert_action())
+        _, _, _, trunc, info = shirt.step(shirt.expert_action())
         assert not trunc
         infos.append(info)
     assert infos[1]["sleeve_term"] > info0["sleeve_term"] + 0.7  # sleeves in

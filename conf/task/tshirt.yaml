@@ -10,6 +10,7 @@ task:
   perturbation: 0.0      # random initial pose (0..1: up to 3 cm and 15 deg); 0 = the paper's setting
   marker_faces: both     # both faces carry the markers; front: only the face up at start
   marker_min_pixels: 3   # a marker is visible with at least this many pixels of its colour
+  demo_noise: 0.2        # scripted demonstrator: share of random actions (init=demo)
   stiffness: 20000.0     # Young's modulus of the bending elasticity, Pa
   friction: 0.8          # cloth-cloth and cloth-table friction
   render_size: 336       # rgb_array frames for people

@@ -12,6 +12,18 @@ body is moved along a smooth path (lift, carry, lower), the equality is switched
 ``grasp_tolerance`` of the nearest one, the highest is grasped, as a gripper coming from
 above would pinch the uppermost layer of a folded cloth.
 
+Settling ends when every vertex velocity component is below ``settle_velocity`` (checked
+every 5 steps) or after ``settle_steps``. With the environments' defaults (0.05 m/s, 25
+steps) it is nearly always the limit that ends it, and not because of contact jitter alone:
+measured over random actions, 0.25 s after the release the cloth is still slumping (folds
+settling: over the next 0.55 s vertices move 3-12 mm on average, up to 5 cm; the 95th
+percentile vertex speed is still ~0.1 m/s). Jitter-tolerant criteria (95th/90th percentile
+speed below 0.1 m/s, largest 5-step displacement below 0.1-0.2 m/s x 5 dt) or a threshold of
+0.2-0.3 m/s end it only 0.2-3.5 steps earlier on average (of ~56 per action), and a
+shorter limit leaves visibly more motion after the observation, so the limit stays the
+effective rule. :class:`PrimitiveResult` reports the settle steps and whether the criterion
+ended them (``bench/bench_cloth.py`` prints both).
+
 Stability is checked on the way (NaN, vertices flying off, MuJoCo warnings); an unstable
 simulation is reported back, never raised, so the environment can truncate the episode.
 """

@@ -24,6 +24,11 @@ Actions (``Discrete(200)``): ``a = p * 20 + d``.
 Reward: :func:`shirt_reward` on the markers found by colour segmentation of the
 observation (``reward_source="image"``) or by rasterising the vertex positions
 (``reward_source="state"``).
+
+Scripted policies: :meth:`TShirtEnv.demo_action` (the noisy non-expert demonstrator used by
+``dpnlab demo`` and ``init=demo``) and :meth:`TShirtEnv.expert_action` (a good scripted
+policy, the reference). Mean step reward over T = 8 from the flat start (seeds 0-7):
+random -0.42, demonstrator -0.20, expert +0.26.
 """
 
 from __future__ import annotations
