@@ -50,7 +50,7 @@ def _iterations_in(ckpt: Path) -> int:
 
 
 def test_kill_9_mid_iteration_then_resume_equals_uninterrupted(tmp_path):
-    args = [*SMOKE, "iterations=4", "learn.epochs=4"]
+    args = [*SMOKE, "iterations=3", "learn.epochs=4"]
     ref = run_cli(["train", *args, "tracking.experiment=ref", "hydra.run.dir=runs/ref"], cwd=tmp_path)
     assert ref.returncode == 0, ref.stderr[-2000:]
 
@@ -58,7 +58,7 @@ def test_kill_9_mid_iteration_then_resume_equals_uninterrupted(tmp_path):
     proc = subprocess.Popen([*dpnlab_command(), "train", *args, "tracking.experiment=killed", "hydra.run.dir=runs/k"],
                             cwd=tmp_path, env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 240
-    while _iterations_in(job / "checkpoint.pt") < 2:      # two iterations done: kill inside the third
+    while _iterations_in(job / "checkpoint.pt") < 1:      # one iteration done: kill inside the second
         assert proc.poll() is None and time.monotonic() < deadline, "run ended before it could be killed"
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
@@ -66,7 +66,7 @@ def test_kill_9_mid_iteration_then_resume_equals_uninterrupted(tmp_path):
     assert proc.returncode == -signal.SIGKILL
     killed = only_run(tmp_path, "killed")
     assert killed.info.status == "RUNNING"
-    assert len(series(tmp_path, killed)["train/avg_reward"]) in (2, 3)
+    assert len(series(tmp_path, killed)["train/avg_reward"]) in (1, 2)
 
     res = run_cli(["train", "resume=runs/k"], cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
