@@ -118,7 +118,8 @@ class Run:
             self.init_loss = self.agent.initialise(self.memory, self.cfg.learn.init_updates)
 
     # ------------------------------------------------------------------ Algorithm 1
-    def run_episode(self, seed: int, greedy: bool, learn: bool, timers: dict, on_step=None) -> float:
+    def run_episode(self, seed: int, greedy: bool, learn: bool, timers: dict) -> float:
+        """One episode of at most T steps; returns its mean step reward. ``learn``: store and train."""
         cfg, env, agent = self.cfg, self.env, self.agent
         t0 = time.perf_counter()
         obs, _ = env.reset(seed=seed)
@@ -135,13 +136,7 @@ class Run:
                 agent.observe()
                 self.state.samples += 1
                 if cfg.learn.update_every == "step":
-                    t0 = time.perf_counter()
-                    loss = agent.learn_step(self.memory)
-                    timers["update"] += time.perf_counter() - t0
-                    if loss is not None:
-                        timers["losses"].append(loss)
-            if on_step:
-                on_step(nobs)
+                    self._timed_update(timers, agent.learn_step, self.memory)
             if info.get("unstable"):
                 log.warning("simulation went unstable (episode truncated): %s", info.get("unstable_reason", ""))
                 timers["unstable"] += 1
@@ -149,6 +144,14 @@ class Run:
             if term or trunc:
                 break
         return total / max(n, 1)
+
+    @staticmethod
+    def _timed_update(timers: dict, fn, *args) -> None:
+        t0 = time.perf_counter()
+        loss = fn(*args)
+        timers["update"] += time.perf_counter() - t0
+        if loss is not None:
+            timers["losses"].append(loss)
 
     def iteration(self, progress=None) -> dict[str, float]:
         """One iteration: M episodes (updating per episode/step/iteration), one greedy eval, metrics.
@@ -169,15 +172,11 @@ class Run:
             rewards.append(self.run_episode(episode_seed(cfg.seed, 0, st.episodes), False, True, timers))
             st.episodes += 1
             if cfg.learn.update_every == "episode":
-                t0 = time.perf_counter()
-                timers["losses"].append(self.agent.update(self.memory, cfg.learn.target_updates))
-                timers["update"] += time.perf_counter() - t0
+                self._timed_update(timers, self.agent.update, self.memory, cfg.learn.target_updates)
             if progress:
                 progress.episode(m, rewards[-1])
         if cfg.learn.update_every == "iteration":
-            t0 = time.perf_counter()
-            timers["losses"].append(self.agent.update(self.memory, cfg.learn.target_updates))
-            timers["update"] += time.perf_counter() - t0
+            self._timed_update(timers, self.agent.update, self.memory, cfg.learn.target_updates)
         eval_timers = {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0}
         evals = [self.run_episode(episode_seed(cfg.seed, 1, st.iteration * cfg.learn.eval_episodes + k),
                                   True, False, eval_timers) for k in range(cfg.learn.eval_episodes)]
