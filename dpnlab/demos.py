@@ -14,8 +14,8 @@ import json
 import os
 import tempfile
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -55,7 +55,11 @@ def human_chooser(env: gym.Env, rng: np.random.Generator, view: Path | None = No
     view.parent.mkdir(parents=True, exist_ok=True)
     plt.imsave(view, img)
     if os.environ.get("DISPLAY"):
-        plt.figure("dpnlab demo"); plt.clf(); plt.imshow(img); plt.axis("off"); plt.pause(0.01)
+        plt.figure("dpnlab demo")
+        plt.clf()
+        plt.imshow(img)
+        plt.axis("off")
+        plt.pause(0.01)
     n = u.action_space.n
     two_part = hasattr(u, "render_grid")   # pick-and-drop tasks: two numbers from the drawn grids
     prompt = (f"[view: {view}] pick and drop numbers (e.g. '2 5'), or an action 0..{n - 1} with 'a N': "

@@ -72,11 +72,13 @@ class Memory:
         idx = self._order()
         if newest is not None:
             idx = idx[-newest:]
+        return self._batch(idx)
+
+    def _batch(self, idx: torch.Tensor) -> Batch:
         return Batch(self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx])
 
     def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
-        idx = torch.randint(0, self.size, (batch_size,), generator=generator)
-        return Batch(self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx])
+        return self._batch(torch.randint(0, self.size, (batch_size,), generator=generator))
 
     def state_dict(self) -> dict:
         b = self.all()
@@ -86,6 +88,6 @@ class Memory:
     def load_state_dict(self, state: dict) -> None:
         self.__init__(int(state["capacity"]), tuple(state["obs"].shape[1:]))
         n = int(state["actions"].shape[0])
-        self.obs[:n], self.next_obs[:n] = state["obs"], state["next_obs"]
-        self.actions[:n], self.rewards[:n], self.terminated[:n] = state["actions"], state["rewards"], state["terminated"]
+        for key in ("obs", "next_obs", "actions", "rewards", "terminated"):
+            getattr(self, key)[:n] = state[key]
         self.size, self.pos = n, n % self.capacity

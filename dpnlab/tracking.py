@@ -14,8 +14,9 @@ import os
 import random
 import subprocess
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Callable, Iterator, TypeVar
+from typing import TypeVar
 
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient

@@ -5,7 +5,6 @@ Every case runs in its own temporary working directory (its own ``runs/`` store)
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -15,9 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from mlflow.tracking import MlflowClient
-
 from conftest import cli_env, dpnlab_command, run_cli, run_count
+from mlflow.tracking import MlflowClient
 from test_cli import assert_input_error, run_inproc
 
 FAULTS = Path(__file__).parent / "faults"
@@ -167,7 +165,8 @@ def files(tmp_path_factory):
     np.savez(d / "demo_dtype.npz", **dict(a, obs=a["obs"].astype(np.float32)))
     np.savez(d / "demo_action.npz", **dict(a, actions=a["actions"] + 1000))
     np.savez(d / "demo_negaction.npz", **dict(a, actions=a["actions"] - 1000))
-    r = a["rewards"].copy(); r[0] = np.nan
+    r = a["rewards"].copy()
+    r[0] = np.nan
     np.savez(d / "demo_nan.npz", **dict(a, rewards=r))
     np.savez(d / "demo_inf.npz", **dict(a, rewards=np.full_like(a["rewards"], np.inf)))
     np.savez(d / "demo_rows.npz", **dict(a, rewards=a["rewards"][:-1]))

@@ -139,7 +139,8 @@ class Agent:
                     y = y_all[idx.to(y_all.device)] if precompute else self.teaching_signal(mb)
                     epoch_losses.append(self.descend(mb, y))
                 losses.extend(epoch_losses)
-                if self.learn.loss_threshold > 0 and float(torch.stack(epoch_losses).mean()) < self.learn.loss_threshold:
+                threshold = self.learn.loss_threshold
+                if threshold > 0 and float(torch.stack(epoch_losses).mean()) < threshold:
                     break
             sub_loss = float(torch.stack(losses[-len(epoch_losses):]).mean())  # one sync per sub-problem
             if not math.isfinite(sub_loss):
