@@ -490,4 +490,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m dpnlab.cli`: run the imported module's main, not this __main__ copy, so that
+    # the state Hydra's callback sets on dpnlab.cli.SweepSummary is the state main() reads
+    from dpnlab.cli import main as _main
+    sys.exit(_main())
