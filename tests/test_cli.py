@@ -16,13 +16,15 @@ from __future__ import annotations
 import json
 import logging
 import os
+import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from conftest import error_lines, run_cli, run_count
+from conftest import cli_env, error_lines, run_cli, run_count
 
 SMOKE = ["experiment=smoke"]
 
@@ -114,8 +116,14 @@ def test_unknown_group_option_lists_the_options(tmp_path, group, options):
     assert run_count(tmp_path / "runs" / "mlflow.db") == 0
 
 
-def test_sweep_of_only_invalid_values_fails_without_runs(tmp_path):
-    proc = run_cli(["sweep", *SMOKE, "eta=0,-1"], cwd=tmp_path)
+@pytest.mark.parametrize("how", ["console_script", "python_m"])
+def test_sweep_of_only_invalid_values_fails_without_runs(tmp_path, how):
+    args = ["sweep", *SMOKE, "eta=0,-1"]
+    if how == "console_script":
+        proc = run_cli(args, cwd=tmp_path)
+    else:   # `python -m dpnlab.cli` loads the module twice (__main__ and dpnlab.cli)
+        proc = subprocess.run([sys.executable, "-m", "dpnlab.cli", *args], cwd=tmp_path, env=cli_env(),
+                              capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     assert "invalid" in proc.stdout
     assert run_count(tmp_path / "runs" / "mlflow.db") == 0
