@@ -1,0 +1,11 @@
+"""dpnlab: Deep P-Network and Dueling DPN beside DQN, as an experiment manager.
+
+Importing dpnlab sets ``OMP_WAIT_POLICY=PASSIVE`` unless the user chose a policy (and before
+torch loads OpenMP): with the default spin-waiting, two jobs sharing cores slow each other
+down badly — measured here, a DDPN gradient step took 1,096 ms next to one other job with
+spinning threads and 199 ms with passive ones (see README, performance).
+"""
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
