@@ -13,8 +13,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -60,10 +58,5 @@ def run_count(db: Path) -> int:
 
 
 def error_lines(stderr: str) -> list[str]:
-    """stderr lines that are not logging/warnings noise."""
+    """The non-blank lines of ``stderr``."""
     return [ln for ln in stderr.splitlines() if ln.strip()]
-
-
-@pytest.fixture(scope="session")
-def cli():
-    return run_cli

@@ -212,7 +212,8 @@ def test_dqn_act_explores_then_exploits():
 
 
 # ------------------------------------------------------------------------------ heads
-@pytest.mark.parametrize("algo, head", [("dqn", "q"), ("dueling_dqn", "dueling_q"), ("dpn", "p"), ("ddpn", "dueling_p")])
+@pytest.mark.parametrize("algo, head",
+                         [("dqn", "q"), ("dueling_dqn", "dueling_q"), ("dpn", "p"), ("ddpn", "dueling_p")])
 def test_algo_selects_its_head(algo, head):
     cfg = make_cfg(f"algo={algo}")
     agent = agent_class(cfg.algo.family)(cfg, SMALL_OBS, 6, CPU, cfg.total_steps)

@@ -23,7 +23,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
 from conftest import cli_env, error_lines, run_cli, run_count
 
 SMOKE = ["experiment=smoke"]

@@ -96,7 +96,8 @@ def make_agent(eta: float, psi0: np.ndarray) -> dpn.Agent:
     cfg = Config()
     cfg.eta = eta
     cfg.seed = 0
-    cfg.algo.name, cfg.algo.family, cfg.algo.dueling, cfg.algo.operator, cfg.algo.loss = "dpn", "dpn", False, "lse", "mse"
+    cfg.algo.name, cfg.algo.family, cfg.algo.dueling = "dpn", "dpn", False
+    cfg.algo.operator, cfg.algo.loss = "lse", "mse"
     cfg.learn.gamma, cfg.learn.epochs, cfg.learn.batch_size, cfg.learn.loss_threshold = GAMMA, EPOCHS, BATCH, 0.0
     # the real agent (built on a small image shape), then the table swapped in
     agent = dpn.Agent(cfg, (36, 36, 1), N_ACTIONS, torch.device("cpu"), total_steps=1000)

@@ -14,7 +14,6 @@ from urllib.parse import unquote, urlparse
 
 import pytest
 import yaml
-
 from conftest import REPO, run_cli
 
 SMOKE = ["experiment=smoke", "threads=1"]
