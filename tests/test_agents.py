@@ -11,7 +11,7 @@ import torch
 from dpnlab import targets
 from dpnlab.agents import agent_class, dpn, dqn
 from dpnlab.config import validate
-from dpnlab.loop import Run
+from dpnlab.loop import Run, read_checkpoint
 from dpnlab.memory import Memory
 from dpnlab.nets import ImageNet
 
@@ -264,7 +264,7 @@ def test_checkpoint_restores_the_whole_run(tmp_path, algo, init):
     assert path.is_file() and not list(path.parent.glob("*.tmp"))
 
     b = Run(cfg, root=tmp_path)
-    state = torch.load(path, weights_only=False, map_location="cpu")
+    state = read_checkpoint(path)                   # what resume reads: torch.load(weights_only=True)
     assert state["run_id"] == "rid"
     b.load_checkpoint(state)
     for p, q in zip(a.agent.net.state_dict().values(), b.agent.net.state_dict().values()):

@@ -121,7 +121,7 @@ def test_tags_git_commit_and_overrides(single_run):
 
 
 def test_artifacts_hydra_config_and_checkpoint(client, single_run, ws, tmp_path):
-    import torch
+    from dpnlab.loop import read_checkpoint
 
     rid = single_run.info.run_id
     uri = single_run.info.artifact_uri
@@ -138,7 +138,7 @@ def test_artifacts_hydra_config_and_checkpoint(client, single_run, ws, tmp_path)
 
     cfg = yaml.safe_load((art / ".hydra" / "config.yaml").read_text())
     assert cfg["learn"]["episodes"] == 2 and cfg["algo"]["name"] == "ddpn" and cfg["iterations"] == 2
-    state = torch.load(art / "checkpoints" / "checkpoint.pt", weights_only=False, map_location="cpu")
+    state = read_checkpoint(art / "checkpoints" / "checkpoint.pt")
     assert state["run_id"] == rid
     assert state["loop"]["iteration"] == 2 and state["loop"]["samples"] == 20
     assert state["memory"]["actions"].shape == (20,)       # memory E=40 holds all 20 transitions
