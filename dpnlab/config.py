@@ -9,6 +9,7 @@ run or a checkpoint. Every problem becomes one :class:`ConfigError` line naming 
 from __future__ import annotations
 
 import inspect
+import math
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -129,7 +130,7 @@ def validate(cfg: DictConfig | dict) -> Config:
         raise ConfigError(_omegaconf_line(err)) from None
 
     L = c.learn
-    _check(c.eta > 0, "eta", "must be > 0", c.eta)
+    _check(math.isfinite(c.eta) and c.eta > 0, "eta", "must be a finite number > 0", c.eta)
     _check(c.iterations >= 1, "iterations", "must be >= 1", c.iterations)
     _check(c.threads >= 1, "threads", "must be >= 1", c.threads)
     for key in ("episodes", "steps", "memory", "target_updates", "epochs", "batch_size", "eval_episodes"):
@@ -139,7 +140,7 @@ def validate(cfg: DictConfig | dict) -> Config:
     _check(L.memory >= L.batch_size, "learn.memory",
            f"must be at least one minibatch (learn.batch_size={L.batch_size})", L.memory)
     _check(0.0 <= L.gamma < 1.0, "learn.gamma", "must be in [0, 1)", L.gamma)
-    _check(L.lr > 0, "learn.lr", "must be > 0", L.lr)
+    _check(math.isfinite(L.lr) and L.lr > 0, "learn.lr", "must be a finite number > 0", L.lr)
     _check(L.diverge_above > 0, "learn.diverge_above", "must be > 0", L.diverge_above)
     _check(L.loss_threshold >= 0, "learn.loss_threshold", "must be >= 0 (0 = off)", L.loss_threshold)
     _check(L.optimizer in ("adam", "rmsprop"), "learn.optimizer", "must be adam or rmsprop", L.optimizer)

@@ -65,6 +65,8 @@ def assert_input_error(proc, cwd: Path, *needles: str) -> str:
 @pytest.mark.parametrize("override, needles", [
     ("eta=0", ["eta", "> 0"]),
     ("eta=-1", ["eta", "> 0"]),
+    ("eta=inf", ["eta", "finite"]),           # used to pass validation and fail later, with a FAILED run
+    ("learn.lr=inf", ["learn.lr", "finite"]),
     ("task.n_dof=0", ["task.n_dof"]),
     ("learn.memory=4", ["learn.memory", "learn.batch_size"]),        # smoke: batch_size 8
     ("learn.episodes=-1", ["learn.episodes"]),
