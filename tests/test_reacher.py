@@ -243,8 +243,8 @@ def _avg_step_reward(policy, n=5, T=30, seeds=range(6)):
         env.reset(seed=s)
         rng = np.random.default_rng(s)
         act = {
-            "random": lambda: int(rng.integers(env.action_space.n)),
-            "demo": lambda: env.demo_action(rng),
+            "random": lambda env=env, rng=rng: int(rng.integers(env.action_space.n)),
+            "demo": lambda env=env, rng=rng: env.demo_action(rng),
             "greedy": env.greedy_action,
             "expert": env.expert_action,
         }[policy]

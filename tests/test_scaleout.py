@@ -16,7 +16,6 @@ import socket
 import stat
 import subprocess
 import sys
-import textwrap
 import time
 import urllib.request
 from pathlib import Path
@@ -251,7 +250,8 @@ def mlflow_server(tmp_path: Path):
         deadline = time.monotonic() + 120
         while True:
             if proc.poll() is not None:
-                raise RuntimeError(f"mlflow server exited {proc.returncode}:\n{(root / 'server.log').read_text()[-3000:]}")
+                log = (root / "server.log").read_text()[-3000:]
+                raise RuntimeError(f"mlflow server exited {proc.returncode}:\n{log}")
             try:
                 with urllib.request.urlopen(f"{url}/health", timeout=2) as r:
                     if r.status == 200:
@@ -259,7 +259,8 @@ def mlflow_server(tmp_path: Path):
             except OSError:
                 pass
             if time.monotonic() > deadline:
-                raise RuntimeError(f"mlflow server not healthy after 120 s:\n{(root / 'server.log').read_text()[-3000:]}")
+                log = (root / "server.log").read_text()[-3000:]
+                raise RuntimeError(f"mlflow server not healthy after 120 s:\n{log}")
             time.sleep(0.5)
         yield {"url": url, "root": root, "proc": proc}
     finally:
