@@ -18,11 +18,10 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import dpnlab_tasks  # noqa: E402,F401
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
-
-import tasks  # noqa: E402,F401
-from tasks.reacher import ReacherEnv  # noqa: E402
+from dpnlab_tasks.reacher import ReacherEnv  # noqa: E402
 
 TARGET_STEPS_PER_S = 5000.0
 

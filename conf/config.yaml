@@ -49,7 +49,7 @@ hydra:
     subdir: ${hydra.job.num}-${algo.name}-eta${eta}-s${seed}
   callbacks:
     sweep_summary:
-      _target_: dpnlab.cli.SweepSummary
+      _target_: dpnlab.commands.sweep.SweepSummary
 
 demo:
   mode: scripted      # scripted | human   (dpnlab demo)

@@ -172,9 +172,8 @@ def validate(cfg: DictConfig | dict) -> Config:
 
 def check_task_kwargs(task: TaskConfig) -> None:
     """Unknown task keys are caught against the env constructor's signature (no env is built)."""
+    import dpnlab_tasks  # noqa: F401  (registers the ids)
     import gymnasium as gym
-
-    import tasks  # noqa: F401  (registers the ids)
 
     try:
         spec = gym.spec(task.env_id)

@@ -17,11 +17,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import dpnlab_tasks  # noqa: F401  (registers the gymnasium ids)
 import gymnasium as gym
 import numpy as np
 import torch
 
-import tasks  # noqa: F401  (registers the gymnasium ids)
 from dpnlab import demos
 from dpnlab.agents import agent_class
 from dpnlab.config import Config, ConfigError

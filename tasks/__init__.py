@@ -12,6 +12,6 @@ Every env class offers, besides the gymnasium API:
 
 from gymnasium.envs.registration import register
 
-register(id="dpnlab/Reacher-v0", entry_point="tasks.reacher:ReacherEnv")
-register(id="dpnlab/Handkerchief-v0", entry_point="tasks.cloth.handkerchief:HandkerchiefEnv")
-register(id="dpnlab/TShirt-v0", entry_point="tasks.cloth.tshirt:TShirtEnv")
+register(id="dpnlab/Reacher-v0", entry_point="dpnlab_tasks.reacher:ReacherEnv")
+register(id="dpnlab/Handkerchief-v0", entry_point="dpnlab_tasks.cloth.handkerchief:HandkerchiefEnv")
+register(id="dpnlab/TShirt-v0", entry_point="dpnlab_tasks.cloth.tshirt:TShirtEnv")

@@ -26,7 +26,7 @@ def cli_env() -> dict[str, str]:
 def dpnlab_command() -> list[str]:
     """The installed console script beside this interpreter (what a user types), else an
     equivalent ``python -c`` (not ``-m dpnlab.cli``: that would load the CLI module twice,
-    once as ``__main__`` and once for Hydra's callback ``dpnlab.cli.SweepSummary``)."""
+    once as ``__main__`` and once for Hydra's callback ``dpnlab.commands.sweep.SweepSummary``)."""
     script = Path(sys.executable).parent / "dpnlab"
     if script.is_file():
         return [str(script)]

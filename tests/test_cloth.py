@@ -6,14 +6,13 @@ Each pick-and-drop takes ~0.1-0.4 s on one core, so the scripted sequences here 
 
 import logging
 
+import dpnlab_tasks  # noqa: F401  (registers the ids)
 import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
-
-import tasks  # noqa: F401  (registers the ids)
-from tasks.cloth.handkerchief import HandkerchiefEnv
-from tasks.cloth.tshirt import TShirtEnv
+from dpnlab_tasks.cloth.handkerchief import HandkerchiefEnv
+from dpnlab_tasks.cloth.tshirt import TShirtEnv
 
 
 @pytest.fixture(scope="module")
@@ -282,7 +281,7 @@ def test_unstable_simulation_truncates_cleanly(kwargs, corrupt, caplog, tmp_path
     _obs0, _ = env.reset(seed=0)
     if corrupt is not None:
         corrupt(env)
-    with caplog.at_level(logging.WARNING, logger="tasks.cloth.base"):
+    with caplog.at_level(logging.WARNING, logger="dpnlab_tasks.cloth.base"):
         truncs = []
         for a in (5, 30, 12):
             obs, r, term, trunc, info = env.step(a)

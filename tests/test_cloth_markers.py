@@ -8,8 +8,7 @@ import math
 
 import numpy as np
 import pytest
-
-from tasks.cloth.markers import (
+from dpnlab_tasks.cloth.markers import (
     Marker,
     find_marker,
     fraction,
@@ -17,7 +16,7 @@ from tasks.cloth.markers import (
     rasterize,
     segment,
 )
-from tasks.cloth.tshirt import TShirtEnv, shirt_reward
+from dpnlab_tasks.cloth.tshirt import TShirtEnv, shirt_reward
 
 NAMES = TShirtEnv.label_names  # table, shirt_front, shirt_back, 4 markers
 H = 84
@@ -160,7 +159,7 @@ def test_tshirt_reward_from_a_handmade_image():
     paint(img, "marker_hem_l", 64, 68, 26, 30)  # u = 28/84, v = 66/84
     env_names = NAMES
     lab = segment(img, env_names)
-    from tasks.cloth.markers import find_markers
+    from dpnlab_tasks.cloth.markers import find_markers
 
     found = find_markers(lab, env_names, [f"marker_{k}" for k in
                                           ("sleeve_r", "sleeve_l", "hem_r", "hem_l")], 3)

@@ -11,7 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 RENDER = (
-    "from tasks.cloth.handkerchief import HandkerchiefEnv\n"
+    "from dpnlab_tasks.cloth.handkerchief import HandkerchiefEnv\n"
     "import os\n"
     "env = HandkerchiefEnv(); obs, _ = env.reset(seed=0)\n"
     "print(os.environ.get('MUJOCO_GL'), obs.shape, int(obs.std() > 5))\n"
@@ -36,7 +36,7 @@ def test_picks_a_headless_backend_when_unset():
 
 
 def test_respects_the_users_choice():
-    out = run("import tasks.cloth.render as r; print(r.GL_BACKEND)", MUJOCO_GL="osmesa")
+    out = run("import dpnlab_tasks.cloth.render as r; print(r.GL_BACKEND)", MUJOCO_GL="osmesa")
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "osmesa"
 
@@ -49,9 +49,8 @@ def test_works_when_mujoco_was_imported_first():
 
 def test_failure_names_the_packages(monkeypatch):
     import mujoco
-
-    from tasks.cloth import render
-    from tasks.cloth.scene import handkerchief_scene
+    from dpnlab_tasks.cloth import render
+    from dpnlab_tasks.cloth.scene import handkerchief_scene
 
     def broken(*a, **k):
         raise mujoco.FatalError("gladLoadGL error")

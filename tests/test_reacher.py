@@ -5,13 +5,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import dpnlab_tasks  # noqa: F401  (registers dpnlab/Reacher-v0)
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
-
-import tasks  # noqa: F401  (registers dpnlab/Reacher-v0)
-from tasks.reacher import (
+from dpnlab_tasks.reacher import (
     ARM_LEVEL,
     DELTAS,
     TARGET_LEVEL,
@@ -24,6 +22,7 @@ from tasks.reacher import (
     forward_kinematics,
     split_action,
 )
+from gymnasium.utils.env_checker import check_env
 
 ROOT = Path(__file__).resolve().parents[1]
 

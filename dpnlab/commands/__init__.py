@@ -1,0 +1,1 @@
+"""The commands of ``dpnlab``, one module each (``dpnlab.cli`` parses and dispatches)."""

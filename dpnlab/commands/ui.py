@@ -1,0 +1,25 @@
+"""``dpnlab ui``: the MLflow UI on 127.0.0.1 against the dpnlab store."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+
+def ui(argv: list[str]) -> int:
+    """The MLflow UI on 127.0.0.1 against the dpnlab store: one worker, job execution off
+    (the defaults start 4 workers and a job runner: ≈3 GB on a laptop)."""
+    import argparse
+
+    from dpnlab.tracking import default_uri, runs_root
+    p = argparse.ArgumentParser(prog="dpnlab ui")
+    p.add_argument("--port", type=int, default=5000)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--uri", default=None, help="backend store (default: the embedded sqlite store)")
+    a = p.parse_args(argv)
+    uri = a.uri or default_uri()
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", a.host,
+           "--port", str(a.port), "--workers", "1", "--default-artifact-root", (runs_root() / "artifacts").as_uri()]
+    print(f"MLflow UI on http://{a.host}:{a.port}  (store {uri})", flush=True)
+    os.execve(sys.executable, cmd, env)   # become the server: signals reach it (and its workers) directly
