@@ -58,8 +58,12 @@ def train(cfg: Config, out_dir: Path | None = None, resume_state: dict | None = 
         run_id = tracker.start(name, to_flat_params(cfg), tags)
         (out_dir / JOB).write_text(json.dumps({"run_id": run_id, "tracking_uri": tracker.uri}))
         run.initialise()
-        if not math.isnan(run.init_loss):
-            tracker.log_metrics({"init/loss": run.init_loss}, step=0)
+        init_metrics = {"init/loss": run.init_loss}
+        if run.demo_batch is not None:   # the demonstrator's level: a reference line of the report
+            init_metrics["demo/avg_reward"] = float(run.demo_batch.rewards.float().mean())
+        init_metrics = {k: v for k, v in init_metrics.items() if not math.isnan(v)}
+        if init_metrics:
+            tracker.log_metrics(init_metrics, step=0)
     status, status_tag = "FAILED", "failed"
     try:
         title = f"{cfg.task.name} {cfg.algo.name} η={cfg.eta:g} seed={cfg.seed}"
