@@ -5,8 +5,16 @@ numpy only: no torch, no dpnlab import (``dpnlab`` imports ``tasks``, never the 
 The MDP
 -------
 * An arm of ``n_dof`` links, each of length ``1/n_dof``, with its base at (0, 0). The state
-  is the vector of *relative* joint angles; the absolute angle of link k is the sum of the
-  first k joint angles. All angles start at 0, so the end effector starts at (1, 0).
+  is the vector of *relative* joint angles; the absolute angle of link k is the direction of
+  the zero pose plus the sum of the first k joint angles. All angles start at 0, so the arm
+  starts stretched along the zero pose: ``zero_pose="+y"`` (default) puts the end effector
+  at (0, 1), ``"+x"`` at (1, 0).
+* Why the zero pose is a parameter: the paper fixes the angles (0) and the base, not the
+  direction the stretched arm points. Along +x the tip starts 0.317 from the target and
+  every single move lowers the reward (doing nothing scores -0.317 per step, random play
+  -0.42): a learner's best short-term bet is to stand still, and every learner here did.
+  Along +y the tip starts 1.683 away and turning the base joint pays at once, which gives
+  the learning curves of the paper's Fig. 5 something to show (measured: README, Results).
 * ``Discrete(5 * n_dof)`` actions: action ``a`` moves joint ``a // 5`` by
   ``DELTAS[a % 5]`` radians; no other joint moves (see :func:`split_action`,
   :func:`action_index`).
@@ -79,12 +87,16 @@ def action_meaning(a: int) -> str:
 # --------------------------------------------------------------------------------------
 # kinematics and reward
 # --------------------------------------------------------------------------------------
-def forward_kinematics(angles: np.ndarray) -> np.ndarray:
+#: Direction (absolute angle, rad) of the stretched zero pose, by ``zero_pose`` name.
+ZERO_POSES: dict[str, float] = {"+x": 0.0, "+y": math.pi / 2, "-x": math.pi, "-y": -math.pi / 2}
+
+
+def forward_kinematics(angles: np.ndarray, base: float = 0.0) -> np.ndarray:
     """Relative joint angles (n,) -> joint positions (n+1, 2), row 0 the base (0, 0),
-    row n the end effector; links of length 1/n."""
+    row n the end effector; links of length 1/n; ``base`` is the zero pose's direction."""
     angles = np.asarray(angles, dtype=np.float64)
     n = angles.shape[0]
-    phi = np.cumsum(angles)
+    phi = base + np.cumsum(angles)
     pts = np.zeros((n + 1, 2))
     pts[1:, 0] = np.cumsum(np.cos(phi)) / n
     pts[1:, 1] = np.cumsum(np.sin(phi)) / n
@@ -96,7 +108,7 @@ def reward_of(ee) -> float:
     return -(abs(float(ee[0]) - TARGET_X) + abs(float(ee[1]) - TARGET_Y))
 
 
-def fold_goal(n_dof: int) -> np.ndarray:
+def fold_goal(n_dof: int, base: float = 0.0) -> np.ndarray:
     """Joint angles that put the end effector exactly on the target by one fold.
 
     The arm is split at joint ``m = n_dof // 2`` into segments of lengths a = m/n and
@@ -112,7 +124,7 @@ def fold_goal(n_dof: int) -> np.ndarray:
     b = 1.0 - a
     r2 = TARGET_X**2 + TARGET_Y**2
     theta = math.acos(max(-1.0, min(1.0, (r2 - a * a - b * b) / (2 * a * b))))
-    g[0] = math.atan2(TARGET_Y, TARGET_X) - math.atan2(b * math.sin(theta), a + b * math.cos(theta))
+    g[0] = math.atan2(TARGET_Y, TARGET_X) - math.atan2(b * math.sin(theta), a + b * math.cos(theta)) - base
     g[m] += theta
     return g
 
@@ -199,6 +211,8 @@ class ReacherEnv(gym.Env):
     line_width: arm thickness in observation pixels (> 0); scaled for the RGB picture.
     demo_expert_prob: probability that :meth:`demo_action` takes the scripted expert's
         action (otherwise a uniformly random one).
+    zero_pose: direction the arm points with all angles 0: ``"+y"`` (default), ``"+x"``,
+        ``"-x"`` or ``"-y"`` (see the module docstring for why it matters).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
@@ -211,6 +225,7 @@ class ReacherEnv(gym.Env):
         render_size: int = 336,
         line_width: float = 2.0,
         demo_expert_prob: float = 0.5,
+        zero_pose: str = "+y",
     ):
         super().__init__()
         self.n_dof = _check_int("n_dof", n_dof, 1)
@@ -228,6 +243,9 @@ class ReacherEnv(gym.Env):
         ):
             raise ValueError(f"demo_expert_prob: must be a number in [0, 1], got {demo_expert_prob!r}")
         self.demo_expert_prob = float(demo_expert_prob)
+        if zero_pose not in ZERO_POSES:
+            raise ValueError(f"zero_pose: must be one of {', '.join(ZERO_POSES)}, got {zero_pose!r}")
+        self.zero_pose, self.base_angle = zero_pose, ZERO_POSES[zero_pose]
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode: must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
@@ -243,9 +261,9 @@ class ReacherEnv(gym.Env):
         self._big: _Raster | None = None  # RGB rasteriser, built on first render()
 
         self._fold_joint = self.n_dof // 2
-        self.fold_goal = fold_goal(self.n_dof)
+        self.fold_goal = fold_goal(self.n_dof, self.base_angle)
         self.angles = np.zeros(self.n_dof)
-        self._joints = forward_kinematics(self.angles)
+        self._joints = forward_kinematics(self.angles, self.base_angle)
 
     # ---- state --------------------------------------------------------------------------
     @property
@@ -284,7 +302,7 @@ class ReacherEnv(gym.Env):
             if angles.shape != (self.n_dof,):
                 raise ValueError(f"options.angles: must have {self.n_dof} values, got {angles.shape[0]}")
             self.angles = angles.copy()
-        self._joints = forward_kinematics(self.angles)
+        self._joints = forward_kinematics(self.angles, self.base_angle)
         return self._obs(), self._info()
 
     def step(self, action):
@@ -293,7 +311,7 @@ class ReacherEnv(gym.Env):
             raise ValueError(f"action: must be in 0..{self.action_space.n - 1}, got {a}")
         joint, delta = a // N_DELTAS, DELTAS[a % N_DELTAS]
         self.angles[joint] += delta
-        self._joints = forward_kinematics(self.angles)
+        self._joints = forward_kinematics(self.angles, self.base_angle)
         x, y = self._joints[-1]
         reward = -(abs(x - TARGET_X) + abs(y - TARGET_Y))
         return self._obs(), float(reward), False, False, self._info()

@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def make(n=5, **kw):
-    env = ReacherEnv(n_dof=n, **kw)
+    """An env along +x (the geometry these tests were written for; +y has its own tests)."""
+    env = ReacherEnv(n_dof=n, **{"zero_pose": "+x", **kw})
     env.reset(seed=0)
     return env
 
@@ -54,7 +55,7 @@ def test_forward_kinematics_known_angles(angles, ee):
     assert pts.shape == (len(angles) + 1, 2)
     assert pts[0].tolist() == [0.0, 0.0]
     assert pts[-1] == pytest.approx(ee, abs=1e-12)
-    env = ReacherEnv(n_dof=len(angles))
+    env = ReacherEnv(n_dof=len(angles), zero_pose="+x")
     _, info = env.reset(options={"angles": angles})
     assert info["ee"] == pytest.approx(ee, abs=1e-12)
     want_r = -(abs(ee[0] - 0.683) + abs(ee[1]))
@@ -67,19 +68,35 @@ def test_intermediate_joints_n2():
 
 
 @pytest.mark.parametrize("n", [1, 5, 50])
-def test_start_state_and_reward(n):
-    env = ReacherEnv(n_dof=n)
+@pytest.mark.parametrize("pose, ee, r0", [("+x", (1.0, 0.0), -0.317), ("+y", (0.0, 1.0), -1.683),
+                                          ("-x", (-1.0, 0.0), -1.683), ("-y", (0.0, -1.0), -1.683)])
+def test_start_state_and_reward(n, pose, ee, r0):
+    env = ReacherEnv(n_dof=n, zero_pose=pose)
     obs, info = env.reset(seed=3)
     assert env.angles.tolist() == [0.0] * n
-    assert info["ee"] == pytest.approx((1.0, 0.0), abs=1e-12)
-    # the no-op action keeps the start: reward -(|1 - 0.683| + 0) = -0.317
+    assert info["ee"] == pytest.approx(ee, abs=1e-12)
+    # the no-op action keeps the start: +x: -(|1 - 0.683| + 0) = -0.317; +y: -(0.683 + 1) = -1.683
     obs, r, term, trunc, info = env.step(action_index(0, 2))
-    assert r == pytest.approx(-0.317, abs=1e-12)
+    assert r == pytest.approx(r0, abs=1e-12)
     assert (term, trunc) == (False, False)
 
 
+def test_default_zero_pose_is_plus_y_and_base_turn_pays():
+    env = ReacherEnv(n_dof=5)
+    assert env.zero_pose == "+y"
+    env.reset(seed=0)
+    # turning the base joint clockwise by 0.0875 rotates the tip (0, 1) to (sin d, cos d)
+    _, r, *_ = env.step(action_index(0, 0))
+    d = 0.0875
+    assert env.ee == pytest.approx((math.sin(d), math.cos(d)), abs=1e-12)
+    assert r == pytest.approx(-(abs(math.sin(d) - 0.683) + math.cos(d)), abs=1e-12)
+    assert r > -1.683 + 0.08
+    with pytest.raises(ValueError, match="^zero_pose:"):
+        ReacherEnv(zero_pose="up")
+
+
 def test_reward_after_a_move_n2():
-    env = ReacherEnv(n_dof=2)
+    env = ReacherEnv(n_dof=2, zero_pose="+x")
     env.reset(options={"angles": (math.pi / 2, -math.pi / 2 - 0.0875)})
     _, r, *_ = env.step(action_index(1, 4))  # joint 1 by +0.0875 -> (pi/2, -pi/2)
     assert r == pytest.approx(-(abs(0.5 - 0.683) + 0.5), abs=1e-12)  # -0.683
@@ -143,7 +160,7 @@ def test_observation_space_and_dtype():
 
 @pytest.mark.parametrize("n", [1, 5, 50])
 def test_image_base_ee_lit_corner_dark(n):
-    env = ReacherEnv(n_dof=n)
+    env = ReacherEnv(n_dof=n, zero_pose="+x")
     rng = np.random.default_rng(n)
     for _ in range(5):
         obs, info = env.reset(options={"angles": rng.uniform(-np.pi, np.pi, n)})
@@ -231,14 +248,15 @@ def test_no_torch_import():
 # ---- demonstrator ----------------------------------------------------------------------------
 def test_fold_goal_reaches_target():
     for n in (2, 3, 5, 50):
-        ee = forward_kinematics(fold_goal(n))[-1]
-        assert ee == pytest.approx((TARGET_X, TARGET_Y), abs=1e-9)
+        for base in (0.0, math.pi / 2):
+            ee = forward_kinematics(fold_goal(n, base), base)[-1]
+            assert ee == pytest.approx((TARGET_X, TARGET_Y), abs=1e-9)
 
 
-def _avg_step_reward(policy, n=5, T=30, seeds=range(6)):
+def _avg_step_reward(policy, n=5, T=30, seeds=range(6), pose="+x"):
     out = []
     for s in seeds:
-        env = ReacherEnv(n_dof=n)
+        env = ReacherEnv(n_dof=n, zero_pose=pose)
         env.reset(seed=s)
         rng = np.random.default_rng(s)
         act = {
@@ -259,6 +277,15 @@ def test_demonstrator_between_random_and_good(n):
     assert r["random"] + 0.03 < r["demo"] < r["greedy"] < r["expert"] - 0.05, r
 
 
+@pytest.mark.parametrize("n", [5, 15])
+def test_demonstrator_from_plus_y(n):
+    """Along +y (the default) a move pays at once: greedy leaves the start, the demonstrator
+    sits between random (-1.6) and the expert (-0.65)."""
+    r = {k: _avg_step_reward(k, n=n, pose="+y") for k in ("random", "demo", "greedy", "expert")}
+    assert r["greedy"] == pytest.approx(-0.607, abs=2e-3)
+    assert r["random"] + 0.4 < r["demo"] < r["expert"] - 0.2, r
+
+
 def test_demo_action_valid_and_seeded():
     env = make(5)
     a1 = [env.demo_action(np.random.default_rng(7)) for _ in range(3)]
@@ -266,4 +293,4 @@ def test_demo_action_valid_and_seeded():
     rng = np.random.default_rng(0)
     acts = [env.demo_action(rng) for _ in range(200)]
     assert all(0 <= a < 25 for a in acts)
-    assert ReacherEnv(n_dof=5, demo_expert_prob=1.0).demo_action(rng) == env.expert_action()
+    assert ReacherEnv(n_dof=5, demo_expert_prob=1.0, zero_pose="+x").demo_action(rng) == env.expert_action()

@@ -7,6 +7,7 @@ task:
   env_id: dpnlab/Reacher-v0
   experiment: reacher-${task.n_dof}dof
   n_dof: 5
+  zero_pose: "+y"   # direction of the stretched start pose (the paper leaves it open; README: Results)
 eta: 1.0            # η
 iterations: 16      # I: 16 x 5 x 30 = 2400 samples, the paper's budget
 learn:
