@@ -190,8 +190,32 @@ def load(path: str | Path, expected: dict) -> Batch:
                  torch.from_numpy(arrays["terminated"].astype(np.float32)))
 
 
-def cache_path(root: Path, meta: dict, n_samples: int, steps: int, seed: int) -> Path:
-    """Where the scripted demonstrations of this task setting are cached (keyed by content)."""
-    key = json.dumps({"meta": meta, "n": n_samples, "steps": steps, "seed": seed}, sort_keys=True)
+def generator_key(env: gym.Env) -> dict:
+    """Everything that makes scripted demonstrations besides (L, T, seed): the env's full
+    constructor arguments *with their defaults* (a changed default changes the demos) and a
+    hash of the source of the env package and of this module (a changed demonstrator too)."""
+    import inspect
+
+    u = env.unwrapped
+    args = {}
+    for name, param in inspect.signature(type(u).__init__).parameters.items():
+        if name != "self" and param.kind in (param.POSITIONAL_OR_KEYWORD, param.KEYWORD_ONLY):
+            value = getattr(u, name, param.default)
+            args[name] = value if isinstance(value, (int, float, str, bool, type(None))) else repr(value)
+    package = Path(inspect.getsourcefile(type(u))).resolve().parent
+    while (package.parent / "__init__.py").is_file():
+        package = package.parent
+    code = hashlib.sha1()
+    for f in sorted([*package.rglob("*.py"), Path(__file__).resolve()]):
+        code.update(f.read_bytes())
+    return {"class": f"{type(u).__module__}.{type(u).__name__}", "args": args, "code": code.hexdigest()[:12]}
+
+
+def cache_path(root: Path, meta: dict, n_samples: int, steps: int, seed: int, generator: dict | None = None) -> Path:
+    """Where the scripted demonstrations of this task setting are cached (keyed by content:
+    the task, L, T, the seed and :func:`generator_key`, so a changed demonstrator, env default
+    or env code never reuses stale demos)."""
+    key = json.dumps({"meta": meta, "n": n_samples, "steps": steps, "seed": seed, "generator": generator},
+                     sort_keys=True, default=str)
     digest = hashlib.sha1(key.encode()).hexdigest()[:10]
     return root / "demos" / f"{meta['env_id'].split('/')[-1].lower()}-L{n_samples}-{digest}.npz"

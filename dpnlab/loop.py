@@ -63,20 +63,24 @@ def episode_seed(seed: int, stream: int, episode: int) -> int:
 
 
 def demonstrations(cfg: Config, env: gym.Env, root: Path):
-    """Algorithm 2's L demonstration transitions: a validated file, or the cached scripted demonstrator."""
+    """Algorithm 2's L demonstration transitions: a validated file, or the cached scripted demonstrator.
+
+    Returns ``(batch, source)``: ``source`` is the file they came from (the cache file's name
+    carries the hash of everything that made them: :func:`dpnlab.demos.cache_path`)."""
     meta = demos.env_meta(env, cfg.task.env_id, cfg.task.kwargs)
     if cfg.init.demo_file:
         batch = demos.load(cfg.init.demo_file, meta)
         if len(batch) < cfg.learn.demo_samples:
             log.warning("demo file %s holds %d transitions < learn.demo_samples=%d: using all of them",
                         cfg.init.demo_file, len(batch), cfg.learn.demo_samples)
-        return batch.index(torch.arange(min(len(batch), cfg.learn.demo_samples)))
-    path = demos.cache_path(root, meta, cfg.learn.demo_samples, cfg.learn.steps, cfg.seed)
+        return batch.index(torch.arange(min(len(batch), cfg.learn.demo_samples))), str(cfg.init.demo_file)
+    path = demos.cache_path(root, meta, cfg.learn.demo_samples, cfg.learn.steps, cfg.seed,
+                            demos.generator_key(env))
     if path.is_file():
-        return demos.load(path, meta)
+        return demos.load(path, meta), str(path)
     batch = demos.record(env, cfg.learn.demo_samples, cfg.learn.steps, cfg.seed)
     demos.save(path, batch, meta)
-    return batch
+    return batch, str(path)
 
 
 @dataclass
@@ -99,7 +103,8 @@ class Run:
         self.env = make_env(cfg)
         obs_shape = tuple(self.env.observation_space.shape)
         self.n_actions = int(self.env.action_space.n)
-        self.demo_batch = demonstrations(cfg, self.env, root) if cfg.init.name == "demo" else None
+        self.demo_batch, self.demo_source = (demonstrations(cfg, self.env, root) if cfg.init.name == "demo"
+                                             else (None, None))
         Agent = agent_class(cfg.algo.family)
         self.agent = Agent(cfg, obs_shape, self.n_actions, self.device, cfg.total_steps)
         dqn_schedule = cfg.learn.update_every == "step"
@@ -166,6 +171,7 @@ class Run:
     def _iteration(self, progress=None) -> dict[str, float]:
         cfg, st = self.cfg, self.state
         before = copy.deepcopy(self.agent.net)
+        self.agent.backup_errors.clear()
         timers = {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0}
         rewards = []
         for m in range(cfg.learn.episodes):

@@ -1,5 +1,15 @@
 """Per-iteration diagnostics: the Bellman error of Eq. 18, how far the policy moved (KL) and
-how random it still is (entropy), all over the transitions in local memory D."""
+how random it still is (entropy), all over the transitions in local memory D.
+
+Two Bellman errors are logged (README, "Metrics"):
+
+* ``bellman_error`` — per target update (:func:`backup_error`): V̂_t from the sub-problem's
+  θ⁻, V̂_t+1 from θ at its end, averaged over the iteration's target updates. The fit error
+  of one DPP/Bellman backup, comparable across algorithms whatever their schedule: the
+  paper's Fig. 7 quantity.
+* ``bellman_error_iter`` — the net before vs after the whole iteration. It mixes 10 target
+  updates (DPN, Table 1) with one (per-step DQN), so it mostly measures value drift.
+"""
 
 from __future__ import annotations
 
@@ -25,7 +35,7 @@ def check_divergence(metrics: dict[str, float], limit: float) -> None:
     The paper reports that very large η diverges (exp(η·A) in Eq. 17 overflows, L_η amplifies
     errors): such a run must stop with a clear reason rather than log NaNs for an hour.
     """
-    for key in ("loss", "bellman_error", "max_abs_output"):
+    for key in ("loss", "bellman_error", "bellman_error_iter", "max_abs_output"):
         v = metrics.get(key)
         if v is None:
             continue
@@ -36,11 +46,25 @@ def check_divergence(metrics: dict[str, float], limit: float) -> None:
 
 
 @torch.no_grad()
+def backup_error(agent, old: torch.nn.Module, data) -> float:
+    """Eq. 18 for one target update: mean |V_θ(s) − (r + γ V_θ⁻(s'))| over ``data``, where
+    ``old`` is the sub-problem's θ⁻ and ``agent.net`` is θ at its end."""
+    d = agent.device
+    residual = targets.bellman_residual(agent.state_value(agent.outputs(data.obs)), data.rewards.to(d),
+                                        agent.state_value(agent.outputs(data.next_obs, old)),
+                                        data.terminated.to(d), agent.learn.gamma)
+    return float(residual.mean())
+
+
+@torch.no_grad()
 def iteration_metrics(agent, before: torch.nn.Module, memory: Memory, window: int) -> dict[str, float]:
     """Metrics of one iteration from the network ``before`` its updates and ``agent.net`` after.
 
-    * ``bellman_error`` (Eq. 18): mean |V_after(s) − (r + γ V_before(s'))|, V = L_η P for
+    * ``bellman_error`` (Eq. 18, per target update): the mean of ``agent.backup_errors``
+      (filled by the agent at each θ⁻ ← θ, see :func:`backup_error`), when there were any;
+    * ``bellman_error_iter``: mean |V_after(s) − (r + γ V_before(s'))| over D, V = L_η P for
       DPN/DDPN and V = E_π Q under the acting policy for DQN/DDQN (``agent.state_value``);
+    Agents without a value function (``agent.has_value`` False: supervised, random) log neither.
     * ``policy_kl``: mean KL(π_after ‖ π_before) over the states of D;
     * ``entropy``: mean entropy of π_after over the states of D;
     * ``max_abs_output``: the largest |P| or |Q| on D (DPP's preferences grow with the action
@@ -60,5 +84,10 @@ def iteration_metrics(agent, before: torch.nn.Module, memory: Memory, window: in
     pi_before = agent.policy_probs(out_before_s).clamp_min(1e-12)
     kl = (pi_after * (pi_after.log() - pi_before.log())).sum(-1)
     entropy = -(pi_after * pi_after.log()).sum(-1)
-    return {"bellman_error": float(residual.mean()), "policy_kl": float(kl.mean()),
-            "entropy": float(entropy.mean()), "max_abs_output": float(out_after.abs().max())}
+    out = {"policy_kl": float(kl.mean()), "entropy": float(entropy.mean()),
+           "max_abs_output": float(out_after.abs().max())}
+    if agent.has_value:
+        out["bellman_error_iter"] = float(residual.mean())
+        if agent.backup_errors:
+            out["bellman_error"] = sum(agent.backup_errors) / len(agent.backup_errors)
+    return out

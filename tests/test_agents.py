@@ -135,6 +135,73 @@ def test_update_target_is_fixed_within_a_subproblem():
     assert not torch.allclose(p_s, p_s_online)
 
 
+# ------------------------------------------------------------------------------ Bellman error (Eq. 18)
+@pytest.mark.parametrize("algo", ["dpn", "ddpn", "dqn_episode"])
+def test_bellman_error_is_measured_per_target_update(algo):
+    """One entry per θ⁻ ← θ, each |V_θ(s) − (r + γ V_θ⁻(s'))| on D with θ⁻ the sub-problem's
+    target (recomputed here by hand from copies of the nets taken before and after)."""
+    import copy
+    cfg = make_cfg(f"algo={algo}", "learn.batch_size=8", "learn.epochs=2", "learn.lr=1e-3")
+    mem = random_memory(16, capacity=16)
+    agent = agent_class(cfg.algo.family)(cfg, SMALL_OBS, 6, CPU, cfg.total_steps)
+    theta_minus = copy.deepcopy(agent.target)
+    agent.update(mem, n_updates=1)
+    d = mem.all()
+    want = targets.bellman_residual(agent.state_value(agent.outputs(d.obs)), d.rewards,
+                                    agent.state_value(agent.outputs(d.next_obs, theta_minus)), d.terminated,
+                                    cfg.learn.gamma).mean()
+    assert agent.backup_errors == [pytest.approx(float(want), rel=1e-6)]
+    agent.update(mem, n_updates=2)
+    assert len(agent.backup_errors) == 3 and len(set(agent.backup_errors)) == 3
+
+
+def test_per_step_dqn_measures_its_bellman_error_at_each_target_copy():
+    cfg = make_cfg("algo=dqn", "learn.batch_size=4", "algo.target_every=5")
+    mem = random_memory(12, capacity=12)
+    agent = dqn.Agent(cfg, SMALL_OBS, 6, CPU, cfg.total_steps)
+    for _ in range(12):
+        agent.observe()
+        agent.learn_step(mem)
+    assert len(agent.backup_errors) == 2          # copies at env steps 5 and 10
+    assert all(math.isfinite(x) and x > 0 for x in agent.backup_errors)
+
+
+@pytest.mark.parametrize("algo, logged", [("ddpn", True), ("dqn_episode", True), ("supervised", False),
+                                          ("random", False)])
+def test_iteration_logs_bellman_errors_only_for_value_learners(tmp_path, algo, logged):
+    cfg = make_cfg(f"algo={algo}", "init=demo", "iterations=1")
+    run = Run(cfg, root=tmp_path)
+    run.initialise()
+    m = run.iteration()
+    assert ("bellman_error" in m) == logged and ("bellman_error_iter" in m) == logged
+    if logged:   # smoke: M=2 episodes × N=1 target update, the demos' init updates not counted
+        assert m["bellman_error"] == pytest.approx(np.mean(run.agent.backup_errors))
+        assert len(run.agent.backup_errors) == 2
+
+
+def test_dqn_epsilon_after_demo_init_starts_at_epsilon_end(tmp_path):
+    cfg = make_cfg("algo=dqn", "init=demo")
+    run = Run(cfg, root=tmp_path)
+    assert run.agent.epsilon() == pytest.approx(cfg.algo.epsilon_start)
+    run.initialise()
+    assert run.agent.epsilon() == pytest.approx(cfg.algo.epsilon_end)
+
+
+def test_demo_cache_is_keyed_on_env_defaults_and_code(tmp_path):
+    import gymnasium as gym
+
+    from dpnlab import demos
+    env = gym.make("dpnlab/Reacher-v0", n_dof=2)
+    meta = demos.env_meta(env, "dpnlab/Reacher-v0", {"n_dof": 2})
+    key = demos.generator_key(env)
+    assert key["args"]["zero_pose"] == "+y" and key["args"]["demo_expert_prob"] == 0.5
+    other = gym.make("dpnlab/Reacher-v0", n_dof=2, demo_expert_prob=0.9)
+    a = demos.cache_path(tmp_path, meta, 20, 5, 0, key)
+    assert a == demos.cache_path(tmp_path, meta, 20, 5, 0, demos.generator_key(env))
+    assert a != demos.cache_path(tmp_path, meta, 20, 5, 0, demos.generator_key(other))   # same meta, other default
+    assert a != demos.cache_path(tmp_path, meta, 20, 5, 0, {**key, "code": "0" * 12})       # other code
+
+
 # ------------------------------------------------------------------------------ policies
 def test_dpn_policy_probs_is_softmax_eta_p():
     cfg = make_cfg("algo=dpn", "eta=2.5")
@@ -282,7 +349,7 @@ def test_checkpoint_restores_the_whole_run(tmp_path, algo, init):
     c = Run(cfg, root=tmp_path)
     assert any(not torch.equal(p, q) for p, q in zip(a.agent.net.parameters(), c.agent.net.parameters()))
     # ... and the restored run continues exactly like the original
-    keys = ("train/avg_reward", "eval/avg_reward", "loss", "bellman_error", "policy_kl", "entropy")
+    keys = ("train/avg_reward", "eval/avg_reward", "loss", "bellman_error_iter", "policy_kl", "entropy")
     ra, rb = a.iteration(), b.iteration()
     for k in keys:
         assert ra[k] == pytest.approx(rb[k], rel=1e-5, abs=1e-7), k

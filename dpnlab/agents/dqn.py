@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from dpnlab import targets
 from dpnlab.memory import Batch, Memory
-from dpnlab.metrics import Diverged
+from dpnlab.metrics import Diverged, backup_error
 from dpnlab.nets import ImageNet
 
 SIGNAL_CHUNK = 512  # rows per no-grad forward pass when computing the signals for all of D
@@ -33,6 +33,7 @@ class Agent:
     """DQN: ε-greedy acting on Q(s,·;θ), targets r + γ max Q(s',·;θ⁻)."""
 
     head = "q"
+    has_value = True   # a value function to measure the Bellman error of (supervised/random: none)
 
     def __init__(self, cfg: Any, obs_shape: tuple[int, int, int], n_actions: int,
                  device: torch.device, total_steps: int):
@@ -50,11 +51,14 @@ class Agent:
         self.rng = np.random.default_rng(cfg.seed + 1)           # action sampling
         self.env_steps = 0      # transitions observed (drives ε)
         self.grad_steps = 0
+        self.epsilon_offset = 0  # env steps credited to the ε schedule by a prior-policy init
+        self.backup_errors: list[float] = []   # Eq. 18 per target update, since the loop last cleared it
+        self.backup_window = int(cfg.learn.memory)   # D for the per-step schedule: the newest E transitions
 
     # ----------------------------------------------------------------- acting (policy)
     def epsilon(self) -> float:
         """Linear from ε_start to ε_end over ``epsilon_fraction`` of the run's sample budget."""
-        frac = min(1.0, self.env_steps / (self.algo.epsilon_fraction * self.total_steps))
+        frac = min(1.0, (self.env_steps + self.epsilon_offset) / (self.algo.epsilon_fraction * self.total_steps))
         return self.algo.epsilon_start + frac * (self.algo.epsilon_end - self.algo.epsilon_start)
 
     @torch.no_grad()
@@ -117,6 +121,7 @@ class Agent:
         if not math.isfinite(loss):
             raise Diverged(f"non-finite loss ({loss}) at gradient step {self.grad_steps}")
         if self.env_steps % self.algo.target_every == 0:
+            self.backup_errors.append(backup_error(self, self.target, memory.all(newest=self.backup_window)))
             self.sync_target()
         return loss
 
@@ -145,19 +150,29 @@ class Agent:
             sub_loss = float(torch.stack(losses[-len(epoch_losses):]).mean())  # one sync per sub-problem
             if not math.isfinite(sub_loss):
                 raise Diverged(f"non-finite loss ({sub_loss}) in UpdatePNetwork")
+            self.backup_errors.append(backup_error(self, self.target, data))
             self.sync_target()
         return float(torch.stack(losses).mean()) if losses else float("nan")
 
     def initialise(self, memory: Memory, n_updates: int) -> float:
-        """Algorithm 2's prior-policy initialisation: UpdatePNetwork on the demonstrations in D."""
-        return self.update(memory, n_updates)
+        """Algorithm 2's prior-policy initialisation: UpdatePNetwork on the demonstrations in D.
+
+        After it, ε does not restart at ε_start: the initialised Q *is* the prior policy the
+        demonstrations were for, and acting uniformly at random for the first half of the
+        budget would throw it away (DPN likewise acts on its initialised softmax(ηP)). The
+        schedule is advanced to its end, so DQN acts ε_end-greedily from the start.
+        """
+        loss = self.update(memory, n_updates)
+        self.epsilon_offset = int(math.ceil(self.algo.epsilon_fraction * self.total_steps))
+        self.backup_errors.clear()   # the demonstrations' backups are not the learner's
+        return loss
 
     # ----------------------------------------------------------------- state (checkpoints)
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "target": self.target.state_dict(),
                 "optim": self.optim.state_dict(), "gen": self.gen.get_state(),
                 "rng": self.rng.bit_generator.state, "env_steps": self.env_steps,
-                "grad_steps": self.grad_steps}
+                "grad_steps": self.grad_steps, "epsilon_offset": self.epsilon_offset}
 
     def load_state_dict(self, state: dict) -> None:
         self.net.load_state_dict(state["net"])
@@ -166,3 +181,4 @@ class Agent:
         self.gen.set_state(state["gen"])
         self.rng.bit_generator.state = state["rng"]
         self.env_steps, self.grad_steps = int(state["env_steps"]), int(state["grad_steps"])
+        self.epsilon_offset = int(state.get("epsilon_offset", 0))

@@ -12,6 +12,7 @@ from dpnlab.memory import Memory
 
 class Agent(dqn.Agent):
     head = "q"  # logits over actions
+    has_value = False   # no value function: no Bellman error is logged
 
     def epsilon(self) -> float:
         return 0.0
@@ -41,4 +42,5 @@ class Agent(dqn.Agent):
                 loss.backward()
                 self.optim.step()
                 losses.append(loss.detach())
+        self.backup_errors.clear()
         return float(torch.stack(losses).mean())

@@ -61,6 +61,7 @@ def train(cfg: Config, out_dir: Path | None = None, resume_state: dict | None = 
         init_metrics = {"init/loss": run.init_loss}
         if run.demo_batch is not None:   # the demonstrator's level: a reference line of the report
             init_metrics["demo/avg_reward"] = float(run.demo_batch.rewards.float().mean())
+            tracker.set_tags({"demo_source": str(run.demo_source)})
         init_metrics = {k: v for k, v in init_metrics.items() if not math.isnan(v)}
         if init_metrics:
             tracker.log_metrics(init_metrics, step=0)
