@@ -1,12 +1,17 @@
 # @package _global_
 # Paper Fig. 5: learning curves on the n-DOF reacher, four algorithms, with and without
-# prior-policy initialisation, five repetitions.   dpnlab sweep experiment=fig5
+# prior-policy initialisation, five repetitions (160 runs of ~1 h on 2 cores: see fig5_cpu).
+# Our DQNs run under both schedules: per env step (dqn, dueling_dqn: the classic one) and
+# Algorithm 1's per-episode UpdatePNetwork (*_episode): the figure separates the smooth
+# update from the schedule.   dpnlab sweep experiment=fig5
 defaults:
   - override /task: reacher
+tracking:
+  experiment: fig5
 hydra:
   sweeper:
     params:
       task.n_dof: 5,15,25,50
-      algo: dqn,dueling_dqn,dpn,ddpn
+      algo: dqn,dueling_dqn,dqn_episode,dueling_dqn_episode,dpn,ddpn
       init: none,demo
       seed: range(5)

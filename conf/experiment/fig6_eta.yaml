@@ -3,6 +3,8 @@
 #   dpnlab sweep experiment=fig6_eta
 defaults:
   - override /task: reacher
+tracking:
+  experiment: fig6_eta
 hydra:
   sweeper:
     params:

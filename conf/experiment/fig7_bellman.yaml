@@ -1,11 +1,13 @@
 # @package _global_
-# Paper Fig. 7: Bellman error (Eq. 18) over the first 15 iterations, ten repetitions.
-#   dpnlab sweep experiment=fig7_bellman
+# Paper Fig. 7: Bellman error (Eq. 18, per target update: `bellman_error`) over the first
+# 15 iterations, ten repetitions.   dpnlab sweep experiment=fig7_bellman
 defaults:
   - override /task: reacher
 iterations: 15
+tracking:
+  experiment: fig7_bellman
 hydra:
   sweeper:
     params:
-      algo: dqn,dueling_dqn,dpn,ddpn
+      algo: dqn,dueling_dqn,dqn_episode,dueling_dqn_episode,dpn,ddpn
       seed: range(10)

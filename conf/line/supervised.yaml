@@ -1,0 +1,6 @@
+# @package _global_
+# One line of a figure: algo=supervised init=demo (a sweep over `line` crosses algorithms with inits
+# where not every pair exists: supervised needs demonstrations, random has no use for them).
+defaults:
+  - override /algo: supervised
+  - override /init: demo
