@@ -10,10 +10,13 @@ Two measures, both against ``algo=random`` with the same seed:
 * the trained softmax policy's mean step reward over 10 fresh episodes, against the random
   policy's over 50 episodes with the same reset seeds (less noisy than one iteration).
 
-Random acting on the reacher scores about -0.41 per step (the stretched start is -0.317 and
-random moves drift away from the target).
+The tests run on the default start pose (``task.zero_pose=+y``: the tip starts at (0, 1),
+1.683 from the target; random acting scores about -1.6 per step and turning the base joint
+pays at once), where the margins over random are far larger than MARGIN. The figures below
+were measured along +x (the stretched start at -0.317, random about -0.41), the harder
+reading on which the tests were first calibrated; they passed there too.
 
-Measured on the 2-core dev machine (policy over 10 episodes vs random over 50, per step):
+Measured on the 2-core dev machine along +x (policy over 10 episodes vs random over 50, per step):
 
 task.n_dof=2, I=3 (quick test, ~35-55 s):
   seed 0: train [-0.431, -0.381, -0.377], policy -0.347 vs random -0.451

@@ -1,0 +1,25 @@
+# @package _global_
+# One change at a time from Dueling DPN on the 5-DOF reacher, to tell an implementation
+# fault from a budget effect (README, Results). About 25 minutes on 2 CPU cores.
+#   dpnlab sweep experiment=ablation_cpu
+#   dpnlab report report.experiment=ablation_cpu report.by=note
+# Each run: 1 seed, 8 iterations = 1200 samples, U = 3 unless the variant changes it.
+# The paper's values stay the defaults; a variant that reproduces a trend the defaults do not
+# gets a preset of its own, named for what it changes.
+defaults:
+  - override /task: reacher
+  - override /algo: ddpn
+  - override /hydra/launcher: joblib
+threads: 1
+iterations: 8
+learn:
+  epochs: 3
+tracking:
+  experiment: ablation_cpu
+hydra:
+  launcher:
+    n_jobs: 2
+  sweeper:
+    params:
+      ablation: epochs_10,none,gamma_0.9,lr_1e-3,loss_threshold,demo_default,demo_good
+      seed: 0
