@@ -30,7 +30,8 @@ commands:
   gradcam  Grad-CAM maps      dpnlab gradcam run=<run id | run dir>
   ui       MLflow UI          dpnlab ui [--port 5000] [--uri sqlite:///...]
 
-options of the Hydra commands: --cfg job (print the config), --help (Hydra's help), -m/--multirun
+options of the Hydra commands: --cfg job (print the config), --help (Hydra's help), -m/--multirun,
+  -v (libraries' log lines on the terminal too; they always go to the job's log file)
 """
 
 # commands that take their own key=value arguments: "module:function(argv) -> exit code"
@@ -60,37 +61,75 @@ def preflight(overrides: list[str], multirun: bool = False) -> str | None:
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.errors import HydraException, MissingConfigException
+    from omegaconf.errors import OmegaConfBaseException
 
+    for item in overrides:
+        if item.split("=", 1)[0].strip() == "" and "=" in item:
+            return f"override {item!r} has no key (key=value)"
     try:
         parsed = OverridesParser.create().parse_overrides(overrides)
     except HydraException as err:
-        return _one_line(err)
+        return _one_line(err) + _quote_hint(overrides)
     first = []
     for o in parsed:
         key = o.get_key_element()
         if key.lstrip("+~").startswith(("hydra.", "hydra/")) and key != "hydra.searchpath":
             continue   # launcher/sweeper settings: Hydra checks them itself
         sweep = multirun and o.is_sweep_override()
-        first.append(f"{key}={next(iter(o.sweep_string_iterator()))}" if sweep else o.input_line)
+        if sweep:
+            values = next(iter(o.sweep_string_iterator()), None)
+            if values is None:
+                return f"{key}: the sweep {o.input_line.split('=', 1)[1]} has no values"
+            first.append(f"{key}={values}")
+        else:
+            first.append(o.input_line)
     GlobalHydra.instance().clear()
     try:
         with initialize_config_module(config_module="dpnlab_conf", version_base=None):
-            compose("config", overrides=first)
+            cfg = compose("config", overrides=first)
+        problem = _unresolvable(cfg)
+        if problem:
+            return problem
     except MissingConfigException as err:   # unknown group option: one line, with the options
         lines = [ln for ln in str(err).split("Config search path")[0].splitlines() if ln.strip()]
         options = [ln.strip() for ln in lines if ln.startswith(("\t", " "))]
         head = [ln.strip().rstrip(":") for ln in lines if not ln.startswith(("\t", " "))
                 and not ln.startswith(("Config search path", "Set the environment"))]
         return "; ".join(head[:2]) + (f": {', '.join(options)}" if options else "")
-    except HydraException as err:
+    except (HydraException, ValueError, OmegaConfBaseException) as err:   # ValueError: e.g. `algo=1`
         return _one_line(f"{err}\n{err.__cause__ or ''}")
     finally:
         GlobalHydra.instance().clear()
     return None
 
 
+def _unresolvable(cfg) -> str | None:
+    """An interpolation that cannot be resolved (an unset ``${oc.env:VAR}``), named by its key.
+    Hydra would fail on it later with a long traceback, or while making the run dir's name.
+    ``${hydra:...}`` is only known inside a Hydra job: left to the job."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import InterpolationResolutionError
+    try:
+        OmegaConf.to_container(cfg, resolve=True)
+    except InterpolationResolutionError as err:
+        if "HydraConfig was not set" in str(err):
+            return None
+        return f"{err.full_key}: {str(err.msg).splitlines()[0]}"
+    return None
+
+
+def _quote_hint(overrides: list[str]) -> str:
+    """A value with spaces: the shell split it, or Hydra's grammar needs it quoted."""
+    if any(" " in o for o in overrides) or any("=" not in o and not o.startswith("-") for o in overrides):
+        return ("; a value with spaces must be quoted for Hydra inside shell quotes, "
+                "e.g. 'init.demo_file=\"/path/with spaces/demo.npz\"'")
+    return ""
+
+
 def _run_hydra(app, argv: list[str], job_name: str) -> int:
     JobState.started = False
+    if any(a in ("-v", "--verbose") for a in argv):   # libraries' log lines on the terminal too (dpnlab.logs)
+        argv = [a for a in argv if a not in ("-v", "--verbose")] + ["++hydra.job_logging.filters.terminal.everything=true"]
     flags = [a for a in argv if a in ("--multirun", "-m")]
     if not any(a.startswith("-") and a not in ("--multirun", "-m") for a in argv):
         problem = preflight([a for a in argv if a not in ("--multirun", "-m")], multirun=len(flags) > 0)
@@ -115,16 +154,30 @@ def _run_hydra(app, argv: list[str], job_name: str) -> int:
     except ValueError as err:  # Hydra's own argument checks (e.g. --cfg with --multirun)
         if JobState.started:
             raise
-        print(f"dpnlab: error: {err}", file=sys.stderr)
+        print(f"dpnlab: error: {_one_line(err)}", file=sys.stderr)
         return 2
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help", "help"):
+    """Dispatch; Ctrl-C and SIGTERM anywhere end in one line and exit 130 / 143 (see guard)."""
+    from dpnlab.commands.guard import interrupted_line, signal_handlers
+    try:
+        with signal_handlers():
+            return _main(list(sys.argv[1:] if argv is None else argv))
+    except KeyboardInterrupt as err:
+        line, code = interrupted_line(err)
+        print(line, file=sys.stderr)
+        return code
+
+
+def _main(argv: list[str]) -> int:
+    if not argv:   # an error: the usage goes to stderr (with --help it is the answer: stdout)
+        print(USAGE, file=sys.stderr)
+        return 2
+    if argv[0] in ("-h", "--help", "help"):
         print(USAGE)
-        return 0 if argv else 2
+        return 0
     cmd, rest = argv[0], argv[1:]
     if cmd == "train":
         return _run_hydra(train_app, rest, "train")

@@ -119,7 +119,10 @@ def _check(cond: bool, key: str, msg: str, value: Any) -> None:
 
 def validate(cfg: DictConfig | dict) -> Config:
     """Composed config → :class:`Config`, or :class:`ConfigError` with one line naming the key."""
-    raw = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    try:   # resolving runs the interpolations: an unset ${oc.env:...} fails here, as one line
+        raw = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    except OmegaConfBaseException as err:
+        raise ConfigError(_omegaconf_line(err)) from None
     raw.pop("hydra", None)
     task = dict(raw.get("task") or {})
     raw["task"] = {k: task.pop(k) for k in TASK_META_KEYS if k in task} | {"kwargs": task}
@@ -167,6 +170,8 @@ def validate(cfg: DictConfig | dict) -> Config:
     _check(c.device == "auto" or c.device.split(":")[0] in ("cpu", "cuda", "mps"), "device",
            "must be auto, cpu, cuda, cuda:N or mps", c.device)
     check_task_kwargs(c.task)
+    from dpnlab.preflight_checks import check_values  # contradictions between keys, seed range, store URI
+    check_values(c)
     return c
 
 

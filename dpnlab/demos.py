@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import tempfile
+import time
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -121,12 +122,58 @@ def env_meta(env: gym.Env, env_id: str, task_kwargs: dict) -> dict:
             "obs_shape": list(env.observation_space.shape), "task": task_kwargs}
 
 
+def file_mode() -> int:
+    """The mode a plain ``open(path, "w")`` would give a new file (0o666 less the umask).
+
+    ``mkstemp`` creates its files 0600; renamed into place they would keep that, and a team
+    sharing a run or a demo folder could not read each other's files."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def check_out(path: Path) -> None:
+    """:class:`DemoError` unless ``path`` can be written: checked before a person starts typing."""
+    path = Path(path)
+    if path.is_dir():
+        raise DemoError(f"demo.out {path}: is a directory; give a file name, e.g. {path / 'demo.npz'}")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise DemoError(f"demo.out {path}: exists and is not writable")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise DemoError(f"demo.out {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise DemoError(f"demo.out {path}: cannot create files in {parent} (permission denied)")
+
+
+def save_or_fallback(path: Path, batch: Batch, meta: dict, fallback_dir: Path) -> tuple[Path, str | None]:
+    """Save to ``path``; if that fails, to a new file in ``fallback_dir`` (else the temp folder).
+
+    Recorded transitions may be a person's hour of typing: they are never dropped. Returns
+    where they went and, when it was not ``path``, why."""
+    try:
+        return save(path, batch, meta), None
+    except OSError as err:
+        why = f"{type(err).__name__}: {err.strerror or err}"
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for folder in (Path(fallback_dir), Path(tempfile.gettempdir())):
+        try:
+            return save(folder / f"unsaved-demo-{stamp}-{os.getpid()}.npz", batch, meta), why
+        except OSError:
+            continue
+    raise DemoError(f"demo.out {path}: could not be written ({why}), nor a fallback file in "
+                    f"{fallback_dir} or {tempfile.gettempdir()}")
+
+
 def save(path: Path, batch: Batch, meta: dict) -> Path:
     """Write atomically (temp file in the same folder, then rename): never a half file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
     try:
+        os.fchmod(fd, file_mode())
         with os.fdopen(fd, "wb") as f:
             np.savez_compressed(f, obs=batch.obs.numpy(), actions=batch.actions.numpy(),
                                 rewards=batch.rewards.numpy(), next_obs=batch.next_obs.numpy(),
@@ -142,8 +189,12 @@ def load(path: str | Path, expected: dict) -> Batch:
     """Load and validate against ``expected`` (from :func:`env_meta`); :class:`DemoError` if unusable."""
     p = Path(path)
     name = str(path)
+    if p.is_dir():
+        raise DemoError(f"demo file {name}: is a directory, not a demo file (give the .npz file in it)")
     if not p.is_file():
         raise DemoError(f"demo file {name}: not found")
+    if not os.access(p, os.R_OK):
+        raise DemoError(f"demo file {name}: cannot be read (permission denied)")
     try:
         with np.load(p, allow_pickle=False) as z:
             missing = [k for k in (*KEYS, "meta") if k not in z.files]
@@ -152,6 +203,8 @@ def load(path: str | Path, expected: dict) -> Batch:
             arrays = {k: z[k] for k in (*KEYS, "meta")}
     except DemoError:
         raise
+    except PermissionError:
+        raise DemoError(f"demo file {name}: cannot be read (permission denied)") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
         raise DemoError(f"demo file {name}: corrupt or truncated ({type(err).__name__})") from None
     try:

@@ -234,6 +234,7 @@ class Run:
         """Atomic: written to a temp file in the same folder, then renamed over the old one."""
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".pt.tmp")
+        os.fchmod(fd, demos.file_mode())   # the user's umask, not mkstemp's 0600: runs are shared
         os.close(fd)
         try:
             torch.save(self.state_dict(run_id), tmp)

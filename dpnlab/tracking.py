@@ -106,19 +106,39 @@ def git_commit(cwd: Path | None = None) -> str:
         return "unknown"
 
 
+def resolve_uri(uri: str | None) -> str:
+    """The store URI as an absolute one: the default store, and a relative sqlite path, are
+    made absolute against the working directory now, so that a checkpoint that records it
+    resumes into the same store from any directory."""
+    if not uri:
+        return default_uri()
+    db = sqlite_path(uri)
+    if db is not None and not db.is_absolute():
+        query = uri.partition("?")[1] + uri.partition("?")[2]
+        return f"sqlite:///{db.resolve()}{query}"
+    return uri
+
+
+def open_store(uri: str) -> MlflowClient:
+    """A client of ``uri``. A sqlite store is created (schema, migrations) under
+    :func:`store_lock`: every dpnlab process that may create the store (training, ``dpnlab ui``)
+    takes the same lock, so two never migrate one fresh file at once."""
+    db = sqlite_path(uri)
+    if db is None:
+        return MlflowClient(tracking_uri=uri)
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with store_lock(db):   # MlflowClient builds the store (schema, migrations) here
+        return _retry(lambda: MlflowClient(tracking_uri=uri), "open store")
+
+
 class Tracker:
     """One MLflow run. Create it only after the config, env and demos are known good."""
 
     def __init__(self, uri: str | None, experiment: str, artifacts: str | None = None):
-        self.uri = uri or default_uri()
+        self.uri = resolve_uri(uri)
         self.experiment_name = experiment
         self._db = sqlite_path(self.uri)
-        if self._db is None:
-            self.client = MlflowClient(tracking_uri=self.uri)
-        else:
-            self._db.parent.mkdir(parents=True, exist_ok=True)
-            with store_lock(self._db):   # MlflowClient builds the store (schema, migrations) here
-                self.client = _retry(lambda: MlflowClient(tracking_uri=self.uri), "open store")
+        self.client = open_store(self.uri)
         self.run_id: str | None = None
         self._artifact_location = None
         if self.uri.startswith("sqlite:"):

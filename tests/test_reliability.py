@@ -98,7 +98,8 @@ def test_divergence_single_run_fails_with_reason(tmp_path):
     assert run.data.tags["status"] == "diverged"
     assert run.data.tags["diverged_iteration"] == "1"
     assert "loss" in run.data.tags["diverged"] or "max_abs_output" in run.data.tags["diverged"]
-    assert not (Path(run.data.tags["out_dir"]) / "checkpoint.pt").exists()   # no checkpoint of a diverged state
+    # no checkpoint of a diverged state: only the one written when the run started (iteration 0)
+    assert _iterations_in(Path(run.data.tags["out_dir"]) / "checkpoint.pt") == 0
 
 
 def test_divergence_in_a_sweep_leaves_the_other_jobs(tmp_path):
@@ -226,6 +227,28 @@ BAD_INPUT = [
     ([f"resume={C}", "task.n_dof=7"], ["task.n_dof", "5"]),
     ([f"resume={C}", "eta=3"], ["eta"]),
     (["resume=0123456789abcdef0123456789abcdef"], ["0123456789abcdef0123456789abcdef"]),
+    # issue 10: values that passed validation and then crashed (or made a FAILED run)
+    (["seed=-1"], ["seed", "2**32"]),
+    (["seed=9223372036854775809"], ["seed"]),
+    (["learn.memory=1000000000000"], ["learn.memory", "memory available"]),
+    (["device=cpu:abc"], ["device", "cpu:abc"]),
+    (["device=mps"], ["device", "mps"]),
+    (["tracking.uri=bogus://x"], ["tracking.uri", "bogus://x"]),
+    ([f"tracking.uri=sqlite:///{D}/demo.npz/sub/mlflow.db"], ["tracking.uri", "not a folder"]),
+    (["tracking.uri=http://127.0.0.1:9"], ["tracking.uri", "127.0.0.1:9"]),
+    ([f"tracking.artifacts={D}/demo.npz/art"], ["tracking.artifacts", "not a folder"]),
+    (["seed=${oc.env:DPNLAB_TEST_UNSET_VAR}"], ["seed", "DPNLAB_TEST_UNSET_VAR"]),
+    (["=1"], ["'=1'", "no key"]),
+    # issue 10: nothing silently ignored or mislabelled
+    (["algo.name=x"], ["algo.name", "ddpn"]),
+    (["algo=dqn", "algo.dueling=true"], ["algo.name", "dueling_dqn"]),
+    (["algo=random", "algo.dueling=true"], ["algo.dueling", "no dueling variant"]),
+    ([f"init.demo_file={D}/demo.npz"], ["init.demo_file", "init=demo"]),
+    (["tracking.uri=sqlite:///:memory:"], ["tracking.uri", "memory"]),
+    ([f"resume={C}", "experiment=quickstart"], ["experiment=quickstart", "contradicts"]),
+    # issue 10: messages that pointed the wrong way
+    (["init=demo", f"init.demo_file={D}"], ["is a directory"]),
+    (["init=demo", f"init.demo_file={D}/my", "demo.npz"], ["quoted"]),    # the shell split an unquoted space
 ]
 
 
@@ -234,9 +257,10 @@ def test_bad_input_table(tmp_path, capsys, files, overrides, needles):
     args = [o.replace("{d}", str(files)) for o in overrides]
     proc = run_inproc(["train", *SMOKE, *args], tmp_path, capsys)
     assert_input_error(proc, tmp_path, *[n.replace("{d}", str(files)) for n in needles])
+    assert not list(tmp_path.rglob(".hydra")), "a Hydra run dir was left behind"
     # the good run's checkpoint is untouched and its store still holds exactly one run
     assert run_count(files / "runs" / "mlflow.db") == 1
 
 
 def test_bad_input_table_is_large_enough():
-    assert len(BAD_INPUT) >= 25
+    assert len(BAD_INPUT) >= 63

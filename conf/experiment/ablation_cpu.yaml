@@ -1,6 +1,7 @@
 # @package _global_
 # One change at a time from Dueling DPN on the 5-DOF reacher, to tell an implementation
 # fault from a budget effect (README, Results). About 25 minutes on 2 CPU cores.
+# (conf/ablation/ has more variants, e.g. loss_threshold: add them to the list.)
 #   dpnlab sweep experiment=ablation_cpu
 #   dpnlab report report.experiment=ablation_cpu report.by=note
 # Each run: 1 seed, 8 iterations = 1200 samples, U = 3 unless the variant changes it.
@@ -21,5 +22,5 @@ hydra:
     n_jobs: 2
   sweeper:
     params:
-      ablation: epochs_10,none,gamma_0.9,lr_1e-3,loss_threshold,demo_default,demo_good
+      ablation: epochs_10,none,gamma_0.9,lr_1e-3,demo_default,demo_good
       seed: 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,15 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from dpnlab.commands.common import JOB, SUMMARY, JobState, explicit_overrides, fail, hydra_tags, output_dir
+from dpnlab.commands.guard import (
+    Phase,
+    PhaseProgress,
+    RunBusy,
+    discard_own_dir,
+    ended_run,
+    interrupted_line,
+    run_dir_lock,
+)
 from dpnlab.config import Config, ConfigError, to_flat_params, validate
 from dpnlab.demos import DemoError
 from dpnlab.rollout import save_strip
@@ -32,63 +42,91 @@ def train(cfg: Config, out_dir: Path | None = None, resume_state: dict | None = 
     continues where the checkpoint left it, in the same MLflow run and the same output dir:
     params are not logged again, and metrics of iterations the store missed (a kill between
     the checkpoint and the metric write) are logged from the checkpoint's history.
+    The output dir is locked (:func:`run_dir_lock`) while the run is alive.
     """
-    from dpnlab import console
-    from dpnlab.loop import CHECKPOINT, Run
-    from dpnlab.metrics import Diverged
-    from dpnlab.tracking import Tracker, git_commit, runs_root
-
     if resume_state is not None:
         out_dir = Path(resume_state["path"]).parent
     out_dir = out_dir or output_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
+    with run_dir_lock(out_dir):
+        return _train(cfg, out_dir, resume_state)
+
+
+def _train(cfg: Config, out_dir: Path, resume_state: dict | None) -> dict[str, Any]:
+    from dpnlab.loop import Run
+    from dpnlab.tracking import Tracker, runs_root
+
     t_start = time.time()
-    run = Run(cfg, runs_root())                       # env, demos, agent: may raise ConfigError/DemoError
+    run = Run(cfg, _runs_root(out_dir, resume_state, runs_root()))   # env, demos, agent: ConfigError/DemoError
     tracker = Tracker(cfg.tracking.uri, cfg.tracking.experiment or cfg.task.experiment, cfg.tracking.artifacts)
+    phase = Phase()
+    with ended_run(tracker, out_dir, phase):          # from here on the run ends FINISHED, FAILED or KILLED
+        _phases(cfg, run, tracker, out_dir, resume_state, phase)
+    return _write_summary(cfg, run, tracker, tracker.run_id, out_dir, "finished", time.time() - t_start)
+
+
+def _runs_root(out_dir: Path, resume_state: dict | None, default: Path) -> Path:
+    """Where the run keeps its demo cache: on resume the original run's (from its job.json),
+    so that a resume from another directory leaves nothing there."""
+    if resume_state is None:
+        return default
+    try:
+        return Path(json.loads((out_dir / JOB).read_text())["runs_root"])
+    except (OSError, ValueError, KeyError):
+        return default
+
+
+def _phases(cfg: Config, run, tracker, out_dir: Path, resume_state: dict | None, phase: Phase) -> None:
+    """Start (or continue) the MLflow run, initialise, iterate, upload: everything inside the guard."""
+    from dpnlab import console
+    from dpnlab.loop import CHECKPOINT
+    from dpnlab.metrics import Diverged
+    from dpnlab.tracking import git_commit
+
+    ckpt = out_dir / CHECKPOINT
     if resume_state is not None:
+        phase("resume")
         run.load_checkpoint(resume_state)
-        run_id = resume_state["run_id"]
-        tracker.attach(run_id)
+        tracker.attach(resume_state["run_id"])
         tracker.log_missing(run.state.history)
     else:
         name = f"{cfg.algo.name}-eta{cfg.eta:g}-s{cfg.seed}"
         tags = {"mlflow.source.git.commit": git_commit(), "git_commit": git_commit(), "algo": cfg.algo.name,
                 "task": cfg.task.name, "init": cfg.init.name, "status": "running",
                 "out_dir": str(out_dir.resolve()), **hydra_tags()}
-        run_id = tracker.start(name, to_flat_params(cfg), tags)
-        (out_dir / JOB).write_text(json.dumps({"run_id": run_id, "tracking_uri": tracker.uri}))
-        run.initialise()
-        init_metrics = {"init/loss": run.init_loss}
-        if run.demo_batch is not None:   # the demonstrator's level: a reference line of the report
-            init_metrics["demo/avg_reward"] = float(run.demo_batch.rewards.float().mean())
-            tracker.set_tags({"demo_source": str(run.demo_source)})
+        tracker.start(name, to_flat_params(cfg), tags)
+        (out_dir / JOB).write_text(json.dumps({"run_id": tracker.run_id, "tracking_uri": tracker.uri,
+                                               "runs_root": str(run.root)}))
+        run.save_checkpoint(ckpt, tracker.run_id)     # iteration 0: a run stopped from here on is resumable
+    run_id = tracker.run_id
+    if run.demo_batch is not None and run.state.iteration == 0 and len(run.memory) == 0:
+        phase("initialisation")                       # Algorithm 2 (again, after a stop during it)
+        try:
+            run.initialise()
+        except Diverged as err:
+            err.iteration = 0
+            raise
+        run.save_checkpoint(ckpt, run_id)
+        init_metrics = {"init/loss": run.init_loss,   # the demonstrator's level: a reference line of the report
+                        "demo/avg_reward": float(run.demo_batch.rewards.float().mean())}
+        tracker.set_tags({"demo_source": str(run.demo_source)})
         init_metrics = {k: v for k, v in init_metrics.items() if not math.isnan(v)}
         if init_metrics:
             tracker.log_metrics(init_metrics, step=0)
-    status, status_tag = "FAILED", "failed"
-    try:
-        title = f"{cfg.task.name} {cfg.algo.name} η={cfg.eta:g} seed={cfg.seed}"
-        with console.RunProgress(cfg.iterations, cfg.learn.episodes, title) as progress:
-            progress.start(run.state.iteration)
-            for i in range(run.state.iteration, cfg.iterations):
-                metrics = run.iteration(progress)
-                # checkpoint first, then metrics: a kill in between is repaired on resume
-                run.save_checkpoint(out_dir / CHECKPOINT, run_id)
-                tracker.log_metrics(metrics, step=run.state.samples)
-                progress.iteration(i, run.state.samples, metrics)
-        _log_artifacts(tracker, run, out_dir)
-        status, status_tag = "FINISHED", "finished"
-    except Diverged as err:
-        status_tag = "diverged"
-        tracker.set_tags({"diverged": err.reason, "diverged_iteration": str(err.iteration)})
-        raise
-    except KeyboardInterrupt:
-        status, status_tag = "KILLED", "killed"
-        raise
-    finally:
-        tracker.set_tags({"status": status_tag})
-        tracker.finish(status)
-    return _write_summary(cfg, run, tracker, run_id, out_dir, status_tag, time.time() - t_start)
+    title = f"{cfg.task.name} {cfg.algo.name} η={cfg.eta:g} seed={cfg.seed}"
+    with console.RunProgress(cfg.iterations, cfg.learn.episodes, title) as bars:
+        progress = PhaseProgress(bars, phase, cfg.learn.episodes)
+        progress.start(run.state.iteration)
+        for i in range(run.state.iteration, cfg.iterations):
+            phase("iteration")
+            metrics = run.iteration(progress)
+            # checkpoint first, then metrics: a kill in between is repaired on resume
+            phase("checkpoint")
+            run.save_checkpoint(ckpt, run_id)
+            tracker.log_metrics(metrics, step=run.state.samples)
+            progress.iteration(i, run.state.samples, metrics)
+    phase("artifacts")
+    _log_artifacts(tracker, run, out_dir)
 
 
 def _write_summary(cfg: Config, run, tracker, run_id: str, out_dir: Path, status: str, seconds: float) -> dict:
@@ -146,6 +184,21 @@ def resolve_resume(cfg: Config, explicit: list[str]) -> tuple[Config, dict]:
         if now_flat.get(flat_key) != old_flat.get(flat_key):
             raise ConfigError(f"resume: {key}={now_flat.get(flat_key)} contradicts the checkpoint's "
                               f"{key}={old_flat.get(flat_key)} ({state['path']})")
+    if any(item.split("=", 1)[0] == "experiment" for item in explicit):
+        preset = [item for item in explicit if item.split("=", 1)[0] == "experiment"][-1]   # the last one wins
+        free = RESUMABLE | {"demo", "report", "note"}     # not part of what a run computes
+        for key, value in now_flat.items():
+            if key.split(".")[0] in free or key in ("tracking.uri", "tracking.artifacts"):
+                continue
+            if value != old_flat.get(key, value):
+                raise ConfigError(f"resume: {preset} contradicts the checkpoint ({key}={value}, the checkpoint's "
+                                  f"{old_flat.get(key)}): a resumed run keeps its own config; drop {preset}")
+    if not old.tracking.uri:   # a checkpoint from before the URI was recorded: the job's own file has it
+        job = Path(state["path"]).parent / JOB
+        try:
+            old.tracking.uri = json.loads(job.read_text())["tracking_uri"]
+        except (OSError, ValueError, KeyError):
+            pass
     given = {item.split("=", 1)[0] for item in explicit}
     for key in ("iterations", "device", "threads"):
         if key in given:
@@ -170,30 +223,61 @@ def _log_artifacts(tracker, run, out_dir: Path) -> None:
         log.warning("rollout strip not saved: %s", err)
 
 
+def _mlflow_status(cfg: Config, run_id: str) -> str | None:
+    """The run's status in its store (None when it cannot be read)."""
+    from dpnlab.tracking import open_store
+    try:
+        return open_store(cfg.tracking.uri).get_run(run_id).info.status
+    except Exception:
+        return None
+
+
 def train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
-    """The ``@hydra.main`` function of ``train`` and ``sweep``: one job."""
+    """The ``@hydra.main`` function of ``train`` and ``sweep``: one job.
+
+    Everything that can be checked is checked before :func:`train` creates the MLflow run; on
+    a config error the Hydra run dir this job got is removed again (single runs: a sweep keeps
+    each job's dir for its table)."""
     JobState.started = True
     from dpnlab.metrics import Diverged
+    from dpnlab.preflight_checks import check_environment
+    from dpnlab.tracking import resolve_uri
     multirun = hydra_tags().get("sweep_id") is not None
     try:
         cfg = validate(dcfg)
         state = None
         if cfg.resume:
             cfg, state = resolve_resume(cfg, explicit_overrides())
+        cfg.tracking.uri = resolve_uri(cfg.tracking.uri)   # in the checkpoint: resume works from anywhere
+        check_environment(cfg)
+        if state is not None:
             done = int(state["loop"]["iteration"])
-            if done >= cfg.iterations:
+            # a run whose last phase (artifacts) was cut off is not finished: resume repeats that phase
+            if done >= cfg.iterations and _mlflow_status(cfg, state["run_id"]) == "FINISHED":
                 print(f"run {state['run_id']} already finished ({done}/{cfg.iterations} iterations): nothing to do")
+                discard_own_dir(multirun)
                 return {"status": "finished", "run_id": state["run_id"]}
         summary = train(cfg, resume_state=state)
-    except (ConfigError, DemoError) as err:
+        if state is not None:
+            discard_own_dir(multirun)   # the resumed run wrote to its own dir, not to this invocation's
+    except (ConfigError, DemoError, RunBusy) as err:
         if not multirun:
+            discard_own_dir(multirun)
             fail(str(err))
         summary = {"status": "invalid", "error": str(err)}
     except Diverged as err:
-        msg = f"diverged at iteration {err.iteration}: {err.reason} (MLflow run marked FAILED)"
+        where = "during demo initialisation" if err.iteration == 0 else f"at iteration {err.iteration}"
+        msg = f"diverged {where}: {err.reason} (MLflow run marked FAILED)"
         if not multirun:
             fail(msg, code=3)
         summary = {"status": "diverged", "error": msg}
+    except KeyboardInterrupt as err:   # Ctrl-C or SIGTERM: the guard marked the run KILLED
+        if multirun:
+            raise
+        discard_own_dir(multirun)
+        line, code = interrupted_line(err)
+        print(line, file=sys.stderr)
+        raise SystemExit(code) from None
     except Exception as err:
         if not multirun:
             raise

@@ -11,13 +11,21 @@ def ui(argv: list[str]) -> int:
     (the defaults start 4 workers and a job runner: ≈3 GB on a laptop)."""
     import argparse
 
-    from dpnlab.tracking import default_uri, runs_root
+    from dpnlab.tracking import default_uri, open_store, runs_root, sqlite_path
     p = argparse.ArgumentParser(prog="dpnlab ui")
     p.add_argument("--port", type=int, default=5000)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--uri", default=None, help="backend store (default: the embedded sqlite store)")
     a = p.parse_args(argv)
     uri = a.uri or default_uri()
+    if sqlite_path(uri) is not None:
+        # create (or check) the schema under the store lock that training takes too: the server
+        # would otherwise migrate a fresh file while a `dpnlab train` does ("duplicate column name")
+        try:
+            open_store(uri)
+        except Exception as err:
+            print(f"dpnlab: error: cannot open the store {uri}: {str(err).splitlines()[0]}", file=sys.stderr)
+            return 2
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
     cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", a.host,
            "--port", str(a.port), "--workers", "1", "--default-artifact-root", (runs_root() / "artifacts").as_uri()]

@@ -1,0 +1,224 @@
+"""Checks of what would fail *later*, made before any MLflow run or output exists.
+
+:func:`dpnlab.config.validate` checks each value against its type and range. Some values are
+well-typed and still cannot run: a name that contradicts what runs, a seed numpy refuses, a
+device torch cannot open, a store that is unreachable, a local memory larger than the
+machine's RAM, an artifact folder nobody can write. Each of those used to pass validation and
+crash minutes later, leaving a FAILED (or RUNNING) run behind. Here each becomes one
+:class:`ConfigError` line naming the key.
+
+:func:`check_values` needs nothing but the config (called by ``validate``);
+:func:`check_environment` looks at this machine (devices, memory, filesystem, network) and is
+called by ``dpnlab train`` once the config to run is known (after ``resume=`` is resolved).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from dpnlab.config import ConfigError
+
+if TYPE_CHECKING:
+    from dpnlab.config import Config
+
+SEED_MAX = 2**32 - 1          # numpy's legacy seeding and gymnasium's reset seeds stop here
+PROBE_SECONDS = 3.0           # one try at a tracking server (MLflow itself retries for minutes)
+MEMORY_FRACTION = 0.9         # of the memory available now, for the local memory D
+# algo.family → (name without dueling, name with dueling); None: no dueling variant exists
+NAMES: dict[str, tuple[str, str | None]] = {"dpn": ("dpn", "ddpn"), "dqn": ("dqn", "dueling_dqn"),
+                                            "supervised": ("supervised", None), "random": ("random", None)}
+SCHEMES = {"sqlite", "http", "https", "file", "postgresql", "mysql", "mssql", "databricks"}
+
+
+# ---------------------------------------------------------------------------------- config only
+def check_values(c: Config) -> None:
+    """Contradictions and ranges that need only the config."""
+    if not 0 <= c.seed <= SEED_MAX:
+        raise ConfigError(f"seed: must be in [0, 2**32 - 1], got {c.seed}")
+    check_algo_name(c.algo.name, c.algo.family, c.algo.dueling)
+    if c.init.demo_file and c.init.name != "demo":
+        raise ConfigError(f"init.demo_file: given ({c.init.demo_file}) but init={c.init.name}: "
+                          "add init=demo to learn from it")
+    uri = c.tracking.uri
+    if uri:
+        scheme = uri.split("://", 1)[0].split("+", 1)[0].lower() if "://" in uri else ""
+        if scheme not in SCHEMES:
+            raise ConfigError(f"tracking.uri: {uri!r} is not a store MLflow can open "
+                              "(sqlite:///<abs path>, http(s)://host:port, postgresql://...)")
+        if scheme == "sqlite" and uri.removeprefix("sqlite://").strip("/").split("?")[0] in ("", ":memory:"):
+            raise ConfigError(f"tracking.uri: {uri} keeps the run in memory and loses it at exit: "
+                              "use a file, sqlite:///<abs path>")
+
+
+def check_algo_name(name: str, family: str, dueling: bool) -> None:
+    """A run is filed under ``algo.name``: for the built-in families it must be what runs.
+
+    We reject rather than derive: ``algo.name=x`` and ``algo=dqn algo.dueling=true`` are both
+    a user's stated intent that contradicts the rest, and a silently rewritten name is as
+    misleading as a wrong one. Families from outside dpnlab (a module on ``hydra.searchpath``)
+    name themselves."""
+    if family not in NAMES:
+        return
+    plain, duel = NAMES[family]
+    if dueling and duel is None:
+        raise ConfigError(f"algo.dueling: algo.family={family} has no dueling variant, got true")
+    expected = duel if dueling else plain
+    if name != expected:
+        raise ConfigError(f"algo.name: {name!r} is not what runs: algo.family={family} with "
+                          f"algo.dueling={str(dueling).lower()} is {expected} (use algo={expected})")
+
+
+# ---------------------------------------------------------------------------------- this machine
+def check_environment(cfg: Config, obs_shape: tuple[int, ...] | None = None) -> None:
+    """Device, memory, store and artifact location, checked before the run starts."""
+    check_device(cfg.device)
+    check_memory(cfg, obs_shape)
+    check_store(cfg.tracking.uri)
+    check_artifacts(cfg.tracking.uri, cfg.tracking.artifacts)
+    warn_threads(cfg.threads)
+
+
+def check_device(name: str) -> None:
+    import torch
+    if name == "auto":
+        return
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"device: {name!r} is not a device (auto, cpu, cuda, cuda:N or mps)") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device: {name!r} requested but CUDA is not available (use device=auto or cpu)")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError(f"device: {name!r} but this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if dev.type == "mps":
+        mps = getattr(torch.backends, "mps", None)
+        if not (mps and mps.is_available()):
+            raise ConfigError(f"device: {name!r} is not available here (MPS is Apple silicon's GPU; "
+                              f"this is {sys.platform}): use device=auto or cpu")
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available now (Linux: MemAvailable), or None where unknown."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
+        if n < 1000:
+            return f"{n:.3g} {unit}"
+        n /= 1000
+    return f"{n:.3g} EB"
+
+
+def check_memory(cfg: Config, obs_shape: tuple[int, ...] | None) -> None:
+    """D (or DQN's replay) is allocated up front as two uint8 image tensors: capacity × 2 × obs."""
+    if obs_shape is None:
+        from dpnlab.loop import make_env
+        env = make_env(cfg)
+        obs_shape = tuple(env.observation_space.shape)
+        env.close()
+    if cfg.learn.update_every == "step":     # the same capacity rule as dpnlab.loop.Run
+        key, capacity = "algo.replay", min(cfg.algo.replay, cfg.total_steps + cfg.learn.demo_samples)
+    else:
+        key, capacity = "learn.memory", cfg.learn.memory
+    need = capacity * 2 * math.prod(obs_shape)
+    have = available_memory()
+    if have is not None and need > MEMORY_FRACTION * have:
+        raise ConfigError(f"{key}: D needs {_size(need)} ({capacity} transitions × 2 × {math.prod(obs_shape)} B), "
+                          f"more than the {_size(have)} of memory available, got {capacity}")
+
+
+def _writable_target(path: Path) -> str | None:
+    """Why ``path`` (a file or folder to be created) cannot be written, or None."""
+    path = Path(path).expanduser()
+    if path.exists():
+        return None if os.access(path, os.W_OK) else "not writable"
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{parent} is a file, not a folder"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"{parent} is not writable"
+    return None
+
+
+def check_store(uri: str | None) -> None:
+    """The store is reachable: a sqlite file that can be created, or a server that answers."""
+    from dpnlab.tracking import sqlite_path
+    if not uri:
+        from dpnlab.tracking import default_uri
+        uri = default_uri()
+    db = sqlite_path(uri)
+    if db is not None:
+        if db.is_dir():
+            raise ConfigError(f"tracking.uri: {db} is a folder, not a sqlite file")
+        why = _writable_target(db) or (_writable_target(db.parent) if db.exists() else None)
+        if why:
+            raise ConfigError(f"tracking.uri: cannot create or write the store {db} ({why})")
+        return
+    if uri.startswith(("http://", "https://")):
+        probe_server(uri)
+
+
+def probe_server(uri: str, timeout: float = PROBE_SECONDS) -> None:
+    """One request to the server's ``/health`` with a short timeout. Any HTTP answer counts as
+    reachable (auth, proxies); a refused or silent port fails in seconds instead of after
+    MLflow's minutes of retries."""
+    try:
+        with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=timeout):
+            return
+    except urllib.error.HTTPError:
+        return
+    except (urllib.error.URLError, OSError, ValueError) as err:
+        reason = getattr(err, "reason", err)
+        raise ConfigError(f"tracking.uri: no MLflow server answers at {uri} ({reason})") from None
+
+
+def check_artifacts(uri: str | None, artifacts: str | None) -> None:
+    """With the embedded store the artifacts go to a local folder: it must be writable, or the
+    upload fails at the very end of a finished run."""
+    if uri and not uri.startswith("sqlite:"):
+        return
+    if artifacts and "://" in artifacts and not artifacts.startswith("file://"):
+        return
+    if artifacts:
+        path = Path(artifacts.removeprefix("file://"))
+    else:
+        from dpnlab.tracking import runs_root
+        path = runs_root() / "artifacts"
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"tracking.artifacts: {path} is a file, not a folder")
+    why = _writable_target(path)
+    if why:
+        raise ConfigError(f"tracking.artifacts: cannot write artifacts to {path} ({why})")
+
+
+def cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def warn_threads(threads: int) -> None:
+    n = cores()
+    if threads > n:
+        print(f"dpnlab: warning: threads={threads} is more than the {n} CPU cores this process may use "
+              "(oversubscribed threads slow training down)", file=sys.stderr)
