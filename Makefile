@@ -19,6 +19,10 @@ $(STAMP): pyproject.toml .ci/apt-packages.txt
 	# torch first, pinned: a bare `torch` requirement would pull a multi-GB CUDA build.
 	$(BIN)/python -m pip install -q "$(TORCH)"
 	$(BIN)/python -m pip install -q -e ".[dev,cluster]"
+	# grad-cam (dpnlab gradcam) without its declared deps: they include torchvision, which would
+	# replace the pinned torch, and PyPI's torchvision does not run on the CPU build. What its
+	# Grad-CAM path imports (ttach, opencv-python-headless, ...) is declared in pyproject.toml.
+	$(BIN)/python -m pip install -q --no-deps "grad-cam==1.5.7"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -36,6 +40,7 @@ system-deps:
 # The main job: reacher 5-DOF, Dueling DPN, the paper's Table 1 with a shorter budget (a few minutes on 2 cores).
 train: $(STAMP)
 	$(BIN)/dpnlab train experiment=quickstart $(ARGS)
+	@echo "see the runs in the MLflow UI: make ui   (or: source $(BIN)/activate && cd runs && mlflow ui)"
 
 # The default (fast) test set; exit code 5 (no tests collected) is a failure, never a pass.
 test: $(STAMP)

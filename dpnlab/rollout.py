@@ -1,10 +1,47 @@
-"""Pictures of a policy: frame strips of greedy episodes (the paper's Figs. 4, 8, 10)."""
+"""Pictures of a policy from a run's checkpoint: frame strips and GIFs of a greedy episode (the
+paper's Figs. 4, 8, 10) and Grad-CAM heat maps of the chosen actions (Fig. 12).
+
+``dpnlab rollout run=<MLflow run id | run dir | checkpoint file>`` and ``dpnlab gradcam run=...``
+(:func:`main`, :func:`gradcam_main`) load the checkpoint the way ``resume=`` does
+(:func:`dpnlab.commands.train.resolve_resume`: same lookup, same config rebuilt from the
+checkpoint), build only the env and the agent (no memory, no demonstrations: nothing else is
+needed to act, and ``init=demo`` runs would otherwise record demos again), play one greedy
+episode and write the pictures under ``<run dir>/rollout/``. The same files are logged as
+artifacts of the run's MLflow run under ``figures/``, without touching its status: a FINISHED
+run stays FINISHED (``Tracker.attach`` would mark it RUNNING, so it is not used).
+
+Every frame carries its step and step reward, drawn with PIL onto a banner above the picture
+(:func:`annotate`), so the strip PNG is the annotated frames side by side, pixel for pixel, and
+``rollout.json`` beside it holds the actions and rewards the labels were drawn from.
+
+Bad input (unknown key, no such run / dir / store, corrupt checkpoint) is one line
+``dpnlab: error: ...`` naming the key or file, exit code 2, and nothing is written.
+"""
 
 from __future__ import annotations
 
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dpnlab.config import Config, ConfigError
+
+# the keys (key=value) each command takes
+KEYS = ("run", "tracking.uri", "seed", "out", "frames", "threads", "device")
+GRADCAM_KEYS = (*KEYS, "target")
+TARGETS = ("action", "margin")   # gradcam: what the heat map explains (see :func:`gradcam_maps`)
+GIF_MS = 400          # per frame: slow enough to read the reward on each
+STRIP_GAP = 4         # px of white between the strip's frames
+GRID_COLS = 6         # Grad-CAM grid: columns
+GRID_SCALE = 3        # Grad-CAM grid: nearest-neighbour upscaling of the 84 px observations
 
 
+# ---------------------------------------------------------------------------- the old strip
 def save_strip(frames, path: Path, title: str) -> Path:
     """Frames side by side with their step numbers (like the paper's Figs. 8 and 10)."""
     import matplotlib
@@ -21,3 +58,442 @@ def save_strip(frames, path: Path, title: str) -> Path:
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return path
+
+
+# ---------------------------------------------------------------------------- arguments
+class InputError(Exception):
+    """A problem with the user's input: one line, exit code 2, nothing written."""
+
+
+def parse_args(argv: Sequence[str], keys: Sequence[str] = KEYS) -> dict[str, str]:
+    """``key=value`` pairs of ``keys``, checked; ``run`` is required."""
+    args: dict[str, str] = {}
+    for item in argv:
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise InputError(f"{item!r}: expected key=value (keys: {', '.join(keys)})")
+        if key not in keys:
+            raise InputError(f"{key}: unknown key (known: {', '.join(keys)})")
+        args[key] = value
+    if args.get("target", "action") not in TARGETS:
+        raise InputError(f"target: must be one of {', '.join(TARGETS)}, got {args['target']!r}")
+    if not args.get("run"):
+        raise InputError("run: required (an MLflow run id, a run dir or a checkpoint file)")
+    for key, low in (("seed", 0), ("frames", 1), ("threads", 1)):
+        if key in args:
+            try:
+                number = int(args[key])
+            except ValueError:
+                number = low - 1
+            if number < low:
+                raise InputError(f"{key}: must be an integer >= {low}, got {args[key]!r}")
+    return args
+
+
+# ---------------------------------------------------------------------------- loading
+@dataclass
+class Loaded:
+    """A run's checkpoint, its config and where its outputs go."""
+    cfg: Config
+    state: dict
+    run_dir: Path
+    run_id: str
+    uri: str
+
+
+def load_run(target: str, uri: str | None = None) -> Loaded:
+    """The checkpoint named by ``target`` (MLflow run id, run dir or checkpoint file) and the
+    config it was trained with, through :func:`~dpnlab.commands.train.resolve_resume` (so the
+    lookup and the config rebuild are the ones ``resume=`` uses, not a copy of them).
+
+    The tracking URI, unless given: the one the run was logged to (``job.json`` in its dir, else
+    the checkpoint's ``tracking.uri``), else the default store. The run must exist there, since
+    its artifacts go to it.
+    """
+    from dpnlab.commands.train import resolve_resume
+    from dpnlab.tracking import default_uri, sqlite_path
+
+    ask = Config()
+    ask.resume, ask.tracking.uri = target, uri
+    try:
+        cfg, state = resolve_resume(ask, [])
+    except ConfigError as err:   # its messages name the key `resume`: here it is `run`
+        msg = str(err)
+        raise InputError("run:" + msg.removeprefix("resume:") if msg.startswith("resume:") else msg) from None
+    run_dir = Path(state["path"]).resolve().parent
+    run_id = state.get("run_id")
+    if not run_id:
+        raise InputError(f"run: checkpoint {state['path']} names no MLflow run")
+    if uri is None:
+        job = run_dir / "job.json"
+        try:
+            uri = json.loads(job.read_text()).get("tracking_uri") if job.is_file() else None
+        except (OSError, ValueError):
+            uri = None
+        uri = uri or cfg.tracking.uri or default_uri()
+    db = sqlite_path(uri)
+    if db is not None and not db.is_file():
+        raise InputError(f"tracking.uri: no MLflow store at {uri} (run {run_id} of {state['path']})")
+    from mlflow.tracking import MlflowClient
+    try:
+        MlflowClient(uri).get_run(run_id)
+    except Exception:
+        raise InputError(f"run: no MLflow run {run_id} in {uri} (give its store with tracking.uri=)") from None
+    return Loaded(cfg, state, run_dir, run_id, uri)
+
+
+def build_agent(cfg: Config, state: dict):
+    """The checkpoint's agent, with its weights, and nothing else of :class:`dpnlab.loop.Run`."""
+    import torch
+
+    from dpnlab.agents import agent_class
+    from dpnlab.loop import make_env, resolve_device
+    torch.set_num_threads(cfg.threads)
+    env = make_env(cfg)
+    try:
+        obs_shape, n_actions = tuple(env.observation_space.shape), int(env.action_space.n)
+    finally:
+        env.close()
+    agent = agent_class(cfg.algo.family)(cfg, obs_shape, n_actions, resolve_device(cfg.device), cfg.total_steps)
+    agent.load_state_dict(state["agent"])
+    return agent
+
+
+# ---------------------------------------------------------------------------- the episode
+@dataclass
+class Episode:
+    """One greedy episode: ``frames[k]`` is the picture after k steps (frames[0]: the reset),
+    ``observations[k]`` what the agent saw before action ``actions[k]``, which paid ``rewards[k]``."""
+    seed: int
+    frames: list[np.ndarray] = field(default_factory=list)
+    observations: list[np.ndarray] = field(default_factory=list)
+    actions: list[int] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+
+
+def episode_seed_for(cfg: Config, seed: int | None) -> int:
+    """The reset seed: by default that of the strip ``dpnlab train`` logs (stream 2 of the run's
+    seed), so the two show the same episode; ``seed=N`` replaces the run's seed in it."""
+    from dpnlab.loop import episode_seed
+    return episode_seed(cfg.seed if seed is None else seed, 2, 0)
+
+
+def play_greedy(cfg: Config, agent, seed: int) -> Episode:
+    """At most T greedy steps (``render_mode="rgb_array"``), recording frames, inputs, actions, rewards."""
+    from dpnlab.loop import make_env
+    env = make_env(cfg, render_mode="rgb_array")
+    ep = Episode(seed=seed)
+    try:
+        obs, _ = env.reset(seed=seed)
+        ep.frames.append(np.asarray(env.render()))
+        for _ in range(cfg.learn.steps):
+            a = int(agent.act(obs, greedy=True))
+            ep.observations.append(np.asarray(obs))
+            obs, r, term, trunc, _ = env.step(a)
+            ep.actions.append(a)
+            ep.rewards.append(float(r))
+            ep.frames.append(np.asarray(env.render()))
+            if term or trunc:
+                break
+    finally:
+        env.close()
+    return ep
+
+
+# ---------------------------------------------------------------------------- drawing
+def frame_label(step: int, reward: float | None) -> str:
+    """The text on frame ``step``: the reward the step into it paid (none for the reset frame)."""
+    return f"t={step}  start" if reward is None else f"t={step}  r={reward:+.3f}"
+
+
+def _font(size: int):
+    from PIL import ImageFont
+    try:
+        return ImageFont.load_default(size=size)
+    except (TypeError, OSError):   # Pillow without FreeType: the fixed bitmap font
+        return ImageFont.load_default()
+
+
+def _rgb(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim == 3 and image.shape[-1] == 1:
+        image = image[..., 0]
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=-1)
+    return np.ascontiguousarray(image[..., :3], dtype=np.uint8)
+
+
+def annotate(image: np.ndarray, text: str) -> np.ndarray:
+    """``image`` (HxW, HxWx1 or HxWx3 uint8) as RGB under a light banner holding ``text``;
+    the banner's height scales with the image so the label stays readable at any render size."""
+    from PIL import Image, ImageDraw
+    rgb = _rgb(image)
+    h, w = rgb.shape[:2]
+    band = max(12, h // 10)
+    out = Image.new("RGB", (w, h + band), (235, 235, 235))
+    out.paste(Image.fromarray(rgb), (0, band))
+    ImageDraw.Draw(out).text((3, band // 2), text, fill=(0, 0, 0), font=_font(max(8, int(band * 0.7))), anchor="lm")
+    return np.asarray(out)
+
+
+def strip_steps(n_frames: int, max_frames: int) -> list[int]:
+    """Which frames the strip shows: all, or ``max_frames`` spread evenly (first and last kept)."""
+    if n_frames <= max_frames:
+        return list(range(n_frames))
+    return sorted(set(np.linspace(0, n_frames - 1, max_frames).round().astype(int).tolist()))
+
+
+def strip_image(tiles: Sequence[np.ndarray], title: str) -> np.ndarray:
+    """Equal-sized tiles side by side, :data:`STRIP_GAP` px apart, under a title banner."""
+    from PIL import Image, ImageDraw
+    h, w = tiles[0].shape[:2]
+    band = max(14, h // 12)
+    out = Image.new("RGB", (len(tiles) * w + (len(tiles) - 1) * STRIP_GAP, h + band), (255, 255, 255))
+    for k, tile in enumerate(tiles):
+        out.paste(Image.fromarray(tile), (k * (w + STRIP_GAP), band))
+    ImageDraw.Draw(out).text((3, band // 2), title, fill=(0, 0, 0), font=_font(max(8, int(band * 0.7))), anchor="lm")
+    return np.asarray(out)
+
+
+def save_gif(tiles: Sequence[np.ndarray], path: Path) -> Path:
+    """An endlessly looping GIF, one tile per :data:`GIF_MS`. Tiles must differ from their
+    neighbours (the step number does that): Pillow merges identical consecutive frames."""
+    from PIL import Image
+    images = [Image.fromarray(t) for t in tiles]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=GIF_MS, loop=0)
+    return path
+
+
+def _save_png(image: np.ndarray, path: Path) -> Path:
+    from PIL import Image
+    Image.fromarray(image).save(path)
+    return path
+
+
+def _title(cfg: Config, what: str) -> str:
+    return f"{what} - {cfg.task.name} {cfg.algo.name} eta={cfg.eta:g} seed={cfg.seed}"
+
+
+# ---------------------------------------------------------------------------- Grad-CAM
+def import_gradcam():
+    """``pytorch_grad_cam``'s ``GradCAM``, ``ClassifierOutputTarget`` and ``show_cam_on_image``.
+
+    grad-cam is installed with ``pip install --no-deps grad-cam`` (see the Makefile): its
+    declared dependencies include torchvision, and pip would replace our pinned CPU torch with
+    the one PyPI's torchvision wants (PyPI's torchvision does not run on the local CPU build:
+    "operator torchvision::nms does not exist"). The package's ``__init__`` and
+    ``utils/model_targets.py`` / ``utils/image.py`` import torchvision at module level, but the
+    Grad-CAM path used here (``BaseCAM``, ``ClassifierOutputTarget``, ``scale_cam_image``,
+    ``show_cam_on_image``) never calls it: torchvision only serves ``preprocess_image``, the
+    detection targets (``box_iou``) and SESS (``resize``). So when torchvision cannot be
+    imported, a stub stands in for it while ``pytorch_grad_cam`` is imported, and is taken
+    out of ``sys.modules`` again right after, so nothing else ever sees a fake torchvision.
+    Calling any of the stub's functions raises.
+    """
+    import importlib
+    import types
+    try:
+        import torchvision  # noqa: F401  (a working one: nothing to do)
+        stubbed: list[str] = []
+    except Exception:        # missing, or PyPI's build against another torch (RuntimeError)
+        for name in [m for m in sys.modules if m == "torchvision" or m.startswith("torchvision.")]:
+            del sys.modules[name]
+
+        def unavailable(*_a: Any, **_k: Any) -> Any:
+            raise RuntimeError("torchvision is not installed: this part of pytorch_grad_cam is not available")
+
+        stub = {name: types.ModuleType(name) for name in
+                ("torchvision", "torchvision.transforms", "torchvision.transforms.functional", "torchvision.ops")}
+        stub["torchvision"].transforms = stub["torchvision.transforms"]
+        stub["torchvision"].ops = stub["torchvision.ops"]
+        stub["torchvision.transforms"].functional = stub["torchvision.transforms.functional"]
+        for attr in ("Compose", "Normalize", "ToTensor", "Resize"):
+            setattr(stub["torchvision.transforms"], attr, unavailable)
+        stub["torchvision.transforms.functional"].resize = unavailable
+        stub["torchvision.ops"].box_iou = unavailable
+        sys.modules.update(stub)
+        stubbed = list(stub)
+    try:
+        cam_module = importlib.import_module("pytorch_grad_cam")
+        targets = importlib.import_module("pytorch_grad_cam.utils.model_targets")
+        image = importlib.import_module("pytorch_grad_cam.utils.image")
+    except ImportError as err:
+        raise InputError(f"gradcam: the grad-cam package is missing or incomplete ({err}); "
+                         "install it with `make install` (pip install --no-deps grad-cam ttach "
+                         "opencv-python-headless)") from None
+    finally:
+        for name in stubbed:
+            sys.modules.pop(name, None)
+    return cam_module.GradCAM, targets.ClassifierOutputTarget, image.show_cam_on_image
+
+
+def last_conv(net):
+    """The net's last ``Conv2d`` (the Nature torso's 64×3×3/1): the Grad-CAM target layer."""
+    import torch
+    convs = [m for m in net.modules() if isinstance(m, torch.nn.Conv2d)]
+    if not convs:
+        raise InputError("gradcam: the net has no convolution layer")
+    return convs[-1]
+
+
+class ActionMargin:
+    """Grad-CAM target ``P(s,a) − mean_b P(s,b)``: how far action ``a`` stands above the others.
+
+    Why it exists: the net's raw output for an action is mostly a shared level (V(s); with
+    reacher's negative rewards a value far below 0) that the features push *down*. Grad-CAM keeps
+    only positive evidence (a ReLU over the weighted feature maps), so the map of the raw output
+    is often zero everywhere (measured on smoke checkpoints: DQN and Dueling DPN blank on all
+    steps, DPN not). The margin drops the shared level, which cannot change the greedy choice,
+    and explains what makes ``a`` the argmax.
+    """
+
+    def __init__(self, action: int):
+        self.action = int(action)
+
+    def __call__(self, output):
+        return output[..., self.action] - output.mean(-1)
+
+
+def gradcam_maps(net, observations: Sequence[np.ndarray], actions: Sequence[int],
+                 target: str = "action") -> np.ndarray:
+    """Grad-CAM of ``actions[k]`` on ``observations[k]`` (uint8 HxWxC), one backward pass for
+    all: (K, H, W) float32 in [0, 1], at the observation's size. ``target="action"``: the action's
+    output (``ClassifierOutputTarget(a)``); ``"margin"``: :class:`ActionMargin`.
+
+    pytorch_grad_cam reads the input as NCHW (it sizes the maps from the last two dims), while
+    our nets take uint8 NHWC and scale it themselves (:class:`dpnlab.nets.NatureTorso`). A thin
+    wrapper takes NCHW floats in [0, 255] and hands the net NHWC, so the net's own scaling is
+    the one used and the maps are of exactly the function that chose the action.
+    """
+    import torch
+    GradCAM, Target, _ = import_gradcam()
+
+    class NHWC(torch.nn.Module):
+        def __init__(self, inner: torch.nn.Module):
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.inner(x.permute(0, 2, 3, 1).contiguous())
+
+    device = next(net.parameters()).device
+    x = torch.from_numpy(np.stack([np.asarray(o) for o in observations])).permute(0, 3, 1, 2).float().to(device)
+    with GradCAM(model=NHWC(net), target_layers=[last_conv(net)]) as cam:
+        make = Target if target == "action" else ActionMargin
+        maps = cam(input_tensor=x, targets=[make(int(a)) for a in actions])
+    return np.asarray(maps, dtype=np.float32)
+
+
+def overlay(observation: np.ndarray, cam_map: np.ndarray) -> np.ndarray:
+    """The heat map (jet) over the observation, half and half, uint8 RGB at the observation's size."""
+    _, _, show = import_gradcam()
+    return show(_rgb(observation).astype(np.float32) / 255.0, cam_map, use_rgb=True, image_weight=0.5)
+
+
+# ---------------------------------------------------------------------------- commands
+def _prepare(argv: Sequence[str], keys: Sequence[str]) -> tuple[dict[str, str], Loaded, Path]:
+    args = parse_args(argv, keys)
+    loaded = load_run(args["run"], args.get("tracking.uri") or None)
+    if "threads" in args:
+        loaded.cfg.threads = int(args["threads"])
+    if args.get("device"):   # a run trained on cuda, looked at on a laptop: device=cpu
+        from dpnlab.loop import resolve_device
+        loaded.cfg.device = args["device"]
+        try:
+            resolve_device(args["device"])
+        except (ConfigError, RuntimeError) as err:
+            raise InputError(f"device: {err}".replace("device: device: ", "device: ")) from None
+    out = Path(args["out"]).resolve() if args.get("out") else loaded.run_dir / "rollout"
+    if out.exists() and not out.is_dir():
+        raise InputError(f"out: {out} exists and is not a directory")
+    return args, loaded, out
+
+
+def _log(loaded: Loaded, files: dict[str, list[Path]]) -> None:
+    """Artifacts of the existing run (``{artifact dir: files}``); its status is left as it is."""
+    from dpnlab.tracking import Tracker
+    tracker = Tracker(loaded.uri, loaded.cfg.tracking.experiment or loaded.cfg.task.experiment,
+                      loaded.cfg.tracking.artifacts)
+    tracker.run_id = loaded.run_id    # not attach(): that would set the run RUNNING
+    for artifact_dir, paths in files.items():
+        for p in paths:
+            tracker.log_artifact(p, artifact_dir)
+
+
+def _command(argv: Sequence[str], body, keys: Sequence[str]) -> int:
+    """Everything that can fail on the user's input runs before the first file is written."""
+    try:
+        args, loaded, out = _prepare(argv, keys)
+        agent = build_agent(loaded.cfg, loaded.state)
+        seed = episode_seed_for(loaded.cfg, int(args["seed"]) if "seed" in args else None)
+        episode = play_greedy(loaded.cfg, agent, seed)
+        files = body(args, loaded, agent, episode, out)
+    except (InputError, ConfigError) as err:
+        print(f"dpnlab: error: {err}", file=sys.stderr)
+        return 2
+    _log(loaded, files)
+    for paths in files.values():
+        for p in paths:
+            print(p)
+    print(f"logged to MLflow run {loaded.run_id} (figures/) at {loaded.uri}")
+    return 0
+
+
+def _rollout(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path) -> dict[str, list[Path]]:
+    tiles = [annotate(f, frame_label(k, ep.rewards[k - 1] if k else None)) for k, f in enumerate(ep.frames)]
+    shown = strip_steps(len(tiles), int(args.get("frames", 12)))
+    title = _title(loaded.cfg, f"greedy episode, mean step reward {np.mean(ep.rewards):+.3f}")
+    out.mkdir(parents=True, exist_ok=True)
+    strip = _save_png(strip_image([tiles[k] for k in shown], title), out / "rollout_strip.png")
+    gif = save_gif(tiles, out / "rollout.gif")
+    record = out / "rollout.json"
+    record.write_text(json.dumps({"run_id": loaded.run_id, "checkpoint": loaded.state["path"],
+                                  "reset_seed": ep.seed, "actions": ep.actions, "rewards": ep.rewards,
+                                  "strip_frames": shown, "gif_ms": GIF_MS}, indent=1))
+    return {"figures": [strip, gif, record]}
+
+
+def _gradcam(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path) -> dict[str, list[Path]]:
+    if loaded.cfg.algo.family == "random":
+        raise InputError(f"run: algo={loaded.cfg.algo.name} acts at random: there is no decision to explain")
+    if not ep.actions:
+        raise InputError(f"run: the greedy episode of {loaded.state['path']} has no steps")
+    target = args.get("target", "action")
+    maps = gradcam_maps(agent.net, ep.observations, ep.actions, target)
+    blank = int((maps.max(axis=(1, 2)) <= 0).sum())
+    if blank:
+        hint = " (try target=margin: see dpnlab.rollout.ActionMargin)" if target == "action" else ""
+        print(f"dpnlab: warning: the Grad-CAM map is zero everywhere on {blank} of {len(maps)} steps: "
+              f"no positive evidence for the chosen action{hint}", file=sys.stderr)
+    overlays = [overlay(o, m) for o, m in zip(ep.observations, maps)]
+    out.mkdir(parents=True, exist_ok=True)
+    stem = "gradcam" if target == "action" else f"gradcam_{target}"   # both kinds can sit side by side
+    (out / stem).mkdir(exist_ok=True)
+    steps = [_save_png(im, out / stem / f"{stem}_t{k:02d}.png") for k, im in enumerate(overlays)]
+    shown = strip_steps(len(overlays), int(args.get("frames", 12)))
+    tiles = [annotate(np.kron(overlays[k], np.ones((GRID_SCALE, GRID_SCALE, 1), np.uint8)),
+                      f"t={k} a={ep.actions[k]} r={ep.rewards[k]:+.3f}") for k in shown]
+    empty = np.full_like(tiles[0], 255)
+    rows = [tiles[i:i + GRID_COLS] for i in range(0, len(tiles), GRID_COLS)]
+    rows = [r + [empty] * (len(rows[0]) - len(r)) for r in rows]
+    grid_rows = [strip_image(r, _title(loaded.cfg, f"Grad-CAM ({target}) of the greedy action") if i == 0 else "")
+                 for i, r in enumerate(rows)]
+    grid = _save_png(np.concatenate(grid_rows, axis=0), out / f"{stem}_grid.png")
+    data = out / f"{stem}.npz"
+    np.savez_compressed(data, maps=maps, observations=np.stack(ep.observations),
+                        actions=np.asarray(ep.actions), rewards=np.asarray(ep.rewards), reset_seed=ep.seed,
+                        target=target)
+    return {"figures": [grid, data], f"figures/{stem}": steps}
+
+
+def main(argv: list[str]) -> int:
+    """``dpnlab rollout run=... [tracking.uri=] [seed=] [out=] [frames=12] [threads=] [device=]``: the
+    strip PNG (``frames`` of the episode), the GIF (all of it) and ``rollout.json``."""
+    return _command(argv, _rollout, KEYS)
+
+
+def gradcam_main(argv: list[str]) -> int:
+    """``dpnlab gradcam run=... [target=action|margin] [tracking.uri=] [seed=] [out=] [frames=12]
+    [threads=] [device=]``: one overlay PNG per step at the observation's size, a grid of ``frames`` of
+    them, the maps (npz). The layer is the net's last conv (:func:`last_conv`)."""
+    return _command(argv, _gradcam, GRADCAM_KEYS)
