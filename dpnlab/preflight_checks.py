@@ -41,7 +41,7 @@ def check_values(c: Config) -> None:
     """Contradictions and ranges that need only the config."""
     if not 0 <= c.seed <= SEED_MAX:
         raise ConfigError(f"seed: must be in [0, 2**32 - 1], got {c.seed}")
-    check_algo_name(c.algo.name, c.algo.family, c.algo.dueling)
+    check_algo_name(c.algo.name, c.algo.family, c.algo.dueling, c.learn.update_every)
     if c.init.demo_file and c.init.name != "demo":
         raise ConfigError(f"init.demo_file: given ({c.init.demo_file}) but init={c.init.name}: "
                           "add init=demo to learn from it")
@@ -56,9 +56,11 @@ def check_values(c: Config) -> None:
                               "use a file, sqlite:///<abs path>")
 
 
-def check_algo_name(name: str, family: str, dueling: bool) -> None:
+def check_algo_name(name: str, family: str, dueling: bool, update_every: str) -> None:
     """A run is filed under ``algo.name``: for the built-in families it must be what runs.
 
+    The name is ``family`` + ``dueling`` (``dpn``/``ddpn``, ``dqn``/``dueling_dqn``, ...), or that
+    with the schedule it claims (``dqn_episode``: then ``learn.update_every`` must be episode).
     We reject rather than derive: ``algo.name=x`` and ``algo=dqn algo.dueling=true`` are both
     a user's stated intent that contradicts the rest, and a silently rewritten name is as
     misleading as a wrong one. Families from outside dpnlab (a module on ``hydra.searchpath``)
@@ -69,9 +71,13 @@ def check_algo_name(name: str, family: str, dueling: bool) -> None:
     if dueling and duel is None:
         raise ConfigError(f"algo.dueling: algo.family={family} has no dueling variant, got true")
     expected = duel if dueling else plain
-    if name != expected:
-        raise ConfigError(f"algo.name: {name!r} is not what runs: algo.family={family} with "
-                          f"algo.dueling={str(dueling).lower()} is {expected} (use algo={expected})")
+    if name in (expected, f"{expected}_{update_every}"):
+        return
+    base, _, schedule = name.rpartition("_")
+    if base == expected and schedule in ("step", "episode", "iteration"):
+        raise ConfigError(f"algo.name: {name!r} names the {schedule} schedule but learn.update_every={update_every}")
+    raise ConfigError(f"algo.name: {name!r} is not what runs: algo.family={family} with "
+                      f"algo.dueling={str(dueling).lower()} is {expected} (use algo={expected})")
 
 
 # ---------------------------------------------------------------------------------- this machine
