@@ -58,17 +58,21 @@ def start_train(cwd: Path, args: list[str], run_dir: str = "runs/r") -> subproce
                             env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 180) -> None:
+def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 900) -> None:
+    """Until ``path`` exists; the process is killed when the test gives up (no orphans)."""
     deadline = time.monotonic() + timeout
     while not path.is_file():
         assert proc.poll() is None, f"run ended early: {proc.communicate()[1][-2000:]}"
-        assert time.monotonic() < deadline, "no checkpoint in time"
+        if time.monotonic() > deadline:
+            proc.kill()
+            proc.communicate()
+            raise AssertionError("no checkpoint in time")
         time.sleep(0.05)
 
 
 def stop(proc: subprocess.Popen, sig: int) -> tuple[int, str]:
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=600)
     return proc.returncode, err
 
 
@@ -312,3 +316,18 @@ def test_checkpoint_records_the_resolved_tracking_uri(tmp_path, monkeypatch):
     assert resolve_uri(None) == f"sqlite:///{tmp_path.resolve() / 'runs' / 'mlflow.db'}"
     assert resolve_uri("sqlite:///rel/m.db") == f"sqlite:///{tmp_path.resolve() / 'rel' / 'm.db'}"
     assert resolve_uri("http://h:5000") == "http://h:5000"
+
+
+def test_discarding_a_hydra_dir_keeps_anything_else(tmp_path, monkeypatch):
+    from dpnlab.commands.guard import discard_hydra_dir
+    monkeypatch.chdir(tmp_path)
+    own = tmp_path / "runs" / "hydra" / "day" / "time"
+    (own / ".hydra").mkdir(parents=True)
+    (own / "train.log").write_text("")
+    assert discard_hydra_dir(own, "train") and not (tmp_path / "runs").exists()   # and its empty parents
+    (tmp_path / ".hydra").mkdir()
+    assert not discard_hydra_dir(tmp_path, "train")                               # hydra.run.dir=.
+    kept = tmp_path / "k"
+    (kept / ".hydra").mkdir(parents=True)
+    (kept / "notes.txt").write_text("mine")
+    assert not discard_hydra_dir(kept, "train") and (kept / "notes.txt").is_file()

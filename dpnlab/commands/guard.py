@@ -204,14 +204,14 @@ def discard_hydra_dir(out_dir: Path, job_name: str) -> bool:
     """Remove a Hydra run dir that holds nothing but Hydra's own files (its ``.hydra/`` and the
     job log), and the empty folders above it up to the working directory: a command that stopped
     on a config error, or a resume whose output went to the checkpoint's dir, leaves no trace."""
-    out_dir = Path(out_dir).resolve()
-    if not out_dir.is_dir() or (out_dir / "checkpoint.pt").exists():
-        return False
+    out_dir, cwd = Path(out_dir).resolve(), Path.cwd().resolve()
+    if not out_dir.is_dir() or (out_dir / "checkpoint.pt").exists() or out_dir in (cwd, *cwd.parents):
+        return False   # never the working directory (hydra.run.dir=.) or a folder above it
     names = {p.name for p in out_dir.iterdir()}
     if not names <= HYDRA_FILES | {f"{job_name}.log"}:
         return False
     shutil.rmtree(out_dir, ignore_errors=True)
-    cwd, parent = Path.cwd().resolve(), out_dir.parent
+    parent = out_dir.parent
     while parent != cwd and cwd in parent.parents:
         try:
             parent.rmdir()        # only when empty

@@ -58,7 +58,11 @@ def _train(cfg: Config, out_dir: Path, resume_state: dict | None) -> dict[str, A
 
     t_start = time.time()
     run = Run(cfg, _runs_root(out_dir, resume_state, runs_root()))   # env, demos, agent: ConfigError/DemoError
-    tracker = Tracker(cfg.tracking.uri, cfg.tracking.experiment or cfg.task.experiment, cfg.tracking.artifacts)
+    try:   # before any run exists: a store that cannot be opened is one line, not a traceback
+        tracker = Tracker(cfg.tracking.uri, cfg.tracking.experiment or cfg.task.experiment, cfg.tracking.artifacts)
+    except Exception as err:
+        raise ConfigError(f"tracking.uri: cannot open the store {cfg.tracking.uri} "
+                          f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
     phase = Phase()
     with ended_run(tracker, out_dir, phase):          # from here on the run ends FINISHED, FAILED or KILLED
         _phases(cfg, run, tracker, out_dir, resume_state, phase)
