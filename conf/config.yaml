@@ -54,3 +54,10 @@ hydra:
 demo:
   mode: scripted      # scripted | human   (dpnlab demo)
   out: null           # default runs/demos/<task>-<mode>-L<L>.npz
+
+report:               # dpnlab report (ignored by train); the selections below are ANDed
+  experiment: null    # MLflow experiment name(s): report.experiment=a,b  (null = all but `reports`)
+  sweep: null         # a sweep: its sweep_id tag or its parent run id
+  filter: null        # an MLflow filter string, e.g. "params.eta = '0.1'"
+  out: null           # null = runs/reports/<timestamp>/
+  threshold: null     # train/avg_reward level for the summary's samples_to_threshold (null = NaN)

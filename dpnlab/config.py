@@ -86,6 +86,19 @@ class DemoConfig:
 
 
 @dataclass
+class ReportConfig:
+    """Options of ``dpnlab report`` (ignored by train): which runs, where the files go.
+
+    The selections are ANDed; none at all selects every run outside the ``reports`` experiment.
+    """
+    experiment: Optional[list[str]] = None   # MLflow experiment names
+    sweep: Optional[str] = None               # tag sweep_id, or the sweep's parent run id
+    filter: Optional[str] = None              # an MLflow search filter string
+    out: Optional[str] = None                 # default runs/reports/<timestamp>/
+    threshold: Optional[float] = None         # train/avg_reward level for samples_to_threshold
+
+
+@dataclass
 class Config:
     seed: int = 0
     eta: float = 1.0
@@ -99,6 +112,7 @@ class Config:
     init: InitConfig = field(default_factory=InitConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
 
     @property
     def total_steps(self) -> int:

@@ -56,7 +56,10 @@ def check_runs(client: MlflowClient, experiment: str, n: int, seeds: list[int]) 
     exp = client.get_experiment_by_name(experiment)
     assert exp is not None, f"no experiment {experiment!r}"
     runs = client.search_runs([exp.experiment_id], max_results=100)
+    parents = [r for r in runs if r.data.tags.get("dpnlab.kind") == "sweep"]   # a sweep's own run (issue 7)
+    runs = [r for r in runs if r not in parents]
     assert len(runs) == n, [r.info.run_name for r in runs]
+    assert {r.data.tags.get("mlflow.parentRunId") for r in runs} == ({parents[0].info.run_id} if parents else {None})
     assert sorted(int(r.data.params["seed"]) for r in runs) == seeds
     for r in runs:
         assert r.info.status == "FINISHED", (r.info.run_name, r.info.status)

@@ -36,7 +36,8 @@ def client(ws, single):   # after `single`: the store exists and is migrated
 def runs_of(client, experiment: str):
     exp = client.get_experiment_by_name(experiment)
     assert exp is not None, f"no experiment {experiment!r}"
-    return client.search_runs([exp.experiment_id], max_results=100)
+    runs = client.search_runs([exp.experiment_id], max_results=100)
+    return [r for r in runs if r.data.tags.get("dpnlab.kind") != "sweep"]   # not a sweep's parent run (issue 7)
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ Each command lives in its own module of this package; ``dpnlab.cli`` only parses
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -43,7 +44,24 @@ def hydra_tags() -> dict[str, str]:
         tags["sweep_id"] = Path(hc.sweep.dir).name
         tags["sweep_dir"] = str(Path(hc.sweep.dir).resolve())
         tags["job_num"] = str(hc.job.num)
+        parent = read_parent(Path(hc.sweep.dir))
+        if parent is not None:   # the sweep's parent run (dpnlab.commands.sweep): the UI nests the jobs under it
+            tags["mlflow.parentRunId"] = parent["run_id"]
     return tags
+
+
+PARENT = "parent.json"     # in the sweep dir: the sweep's parent MLflow run {"run_id", "tracking_uri", "experiment"}
+
+
+def read_parent(sweep_dir: Path) -> dict | None:
+    """The sweep's parent run, from ``<sweep dir>/parent.json``: a file, so that jobs in other
+    processes (joblib, submitit) find it too. None when the sweep has none (it could not be
+    created) or the file is unreadable: the jobs then run unnested rather than fail."""
+    try:
+        parent = json.loads((Path(sweep_dir) / PARENT).read_text())
+    except (OSError, ValueError):
+        return None
+    return parent if isinstance(parent, dict) and parent.get("run_id") else None
 
 
 def explicit_overrides() -> list[str]:

@@ -1,20 +1,27 @@
 """``dpnlab sweep``: Hydra's multirun of :func:`dpnlab.commands.train.train_entry`, and its table.
 
-The Hydra callback :class:`SweepSummary` (named in ``conf/config.yaml``) prints the table of
-job statuses at the end of a multirun, whatever the launcher.
+The Hydra callback :class:`SweepSummary` (named in ``conf/config.yaml``) makes the sweep one
+unit in MLflow: a parent run created before the first job (its overrides as params), whose id
+every job's run carries as ``mlflow.parentRunId`` (read from ``<sweep dir>/parent.json`` by
+:func:`dpnlab.commands.common.hydra_tags`, so jobs in other processes find it). At the end it
+prints the table of job statuses, whatever the launcher, and ends the parent with that table.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
+import re
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from dpnlab.commands.common import JOB, SUMMARY
+from dpnlab.commands.common import JOB, PARENT, SUMMARY, read_parent
 
 log = logging.getLogger("dpnlab")
 
@@ -33,6 +40,7 @@ class SweepSummary(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         SweepSummary.sweep_dir = Path(config.hydra.sweep.dir)
+        start_parent(config, SweepSummary.sweep_dir)
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         report_sweep(Path(config.hydra.sweep.dir))
@@ -57,8 +65,112 @@ def report_sweep(sweep_dir: Path) -> list[dict]:
         rows.append({"job": job_dir.name.split("-")[0], **row})
     console.print_sweep_summary(rows)
     SweepSummary.failed = sum(r.get("status") != "finished" for r in rows)
+    finish_parent(sweep_dir, rows)
     console.console.print(f"sweep dir: {sweep_dir}")
     return rows
+
+
+def _select(config: DictConfig, key: str) -> Any:
+    """A key of the sweep's base config, or None where it does not resolve (a swept key)."""
+    try:
+        return OmegaConf.select(config, key)
+    except Exception:
+        return None
+
+
+def start_parent(config: DictConfig, sweep_dir: Path) -> str | None:
+    """Create the sweep's parent MLflow run and write ``<sweep dir>/parent.json``.
+
+    Store and experiment are resolved as :func:`dpnlab.commands.train.train` resolves them
+    (``tracking.uri`` or the default sqlite store under ``<cwd>/runs``; ``tracking.experiment``
+    or the task's), from the base config, so the parent sits beside its children. A store
+    that cannot be reached here costs the nesting, not the sweep: a warning, and no parent.
+    """
+    from dpnlab.tracking import Tracker, git_commit
+    overrides = [str(o) for o in (_select(config, "hydra.overrides.task") or [])]
+    sweep_id = sweep_dir.name
+    experiment = _select(config, "tracking.experiment") or _select(config, "task.experiment") or "Default"
+    try:
+        with _quick_http():
+            tracker = Tracker(_select(config, "tracking.uri"), str(experiment), _select(config, "tracking.artifacts"))
+            # MLflow param keys allow [\w-./ ]: `+key`/`~key` overrides become `_key`
+            params = {re.sub(r"[^\w\-./ ]", "_", o.split("=", 1)[0]): o.split("=", 1)[1] if "=" in o else ""
+                      for o in overrides}
+            tags = {"sweep_id": sweep_id, "sweep_dir": str(sweep_dir.resolve()), "dpnlab.kind": "sweep",
+                    "overrides": " ".join(overrides), "status": "running", "git_commit": git_commit(),
+                    "launcher": str(_select(config, "hydra.launcher._target_") or "")}
+            run_id = tracker.start(f"sweep-{sweep_id}", params, tags)
+    except Exception as err:
+        log.warning("sweep parent run not created (the jobs' runs will not be nested): %s", err)
+        return None
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    (sweep_dir / PARENT).write_text(json.dumps({"run_id": run_id, "tracking_uri": tracker.uri,
+                                                "experiment": tracker.experiment_name}))
+    return run_id
+
+
+def finish_parent(sweep_dir: Path, rows: list[dict]) -> None:
+    """End the sweep's parent run with its job table (artifacts ``sweep_table.json``/``.md``,
+    counts as metrics): FINISHED when every job finished, else FAILED."""
+    from dpnlab.tracking import Tracker
+    parent = read_parent(sweep_dir)
+    if parent is None:
+        return
+    counts: dict[str, float] = {"jobs": float(len(rows))}
+    for status in ("finished", "failed", "diverged", "invalid", "killed", "unreadable"):
+        counts[f"jobs_{status}"] = float(sum(r.get("status") == status for r in rows))
+    ok = all(r.get("status") == "finished" for r in rows) and len(rows) > 0
+    made_runs = any((d / JOB).is_file() for d in sweep_dir.glob("*"))
+    try:
+        t = Tracker(parent["tracking_uri"], parent.get("experiment", "unused"))
+        t.run_id = parent["run_id"]
+        if not made_runs:   # every job was bad input: like a bad `train`, leave no MLflow run behind
+            _discard(t)
+            (sweep_dir / PARENT).unlink(missing_ok=True)
+            return
+        (sweep_dir / "sweep_table.json").write_text(json.dumps(rows, indent=1, default=str))
+        (sweep_dir / "sweep_table.md").write_text(_markdown(rows))
+        t.log_metrics(counts, step=0)
+        for name in ("sweep_table.json", "sweep_table.md"):
+            t.log_artifact(sweep_dir / name)
+        t.set_tags({"status": "finished" if ok else "failed"})
+        t.finish("FINISHED" if ok else "FAILED")
+    except Exception as err:  # the table on screen matters more than the parent's end
+        log.warning("could not end the sweep's parent run %s: %s", parent.get("run_id"), err)
+
+
+@contextlib.contextmanager
+def _quick_http() -> Iterator[None]:
+    """Fail fast on an unreachable tracking server (MLflow retries for minutes by default):
+    the parent run is a convenience, and the jobs report an unreachable store themselves."""
+    keys = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1", "MLFLOW_HTTP_REQUEST_TIMEOUT": "20"}
+    saved = {k: os.environ.get(k) for k in keys}
+    os.environ.update({k: v for k, v in keys.items() if saved[k] is None})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+
+
+def _discard(tracker) -> None:
+    """Delete the parent run for good where the store can (``mlflow gc``'s own call), else
+    mark it deleted."""
+    store = getattr(getattr(tracker.client, "_tracking_client", None), "store", None)
+    if callable(getattr(store, "_hard_delete_run", None)):
+        store._hard_delete_run(tracker.run_id)
+    else:
+        tracker.client.delete_run(tracker.run_id)
+
+
+def _markdown(rows: list[dict]) -> str:
+    """The job table as a markdown table (every key any row has, in first-seen order)."""
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    cell = lambda v: str(v).replace("|", "\\|").replace("\n", " ")
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(cell(r.get(c, "")) for c in cols) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
 
 
 def _mark_killed(job: dict) -> None:

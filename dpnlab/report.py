@@ -1,0 +1,317 @@
+"""``dpnlab report``: figures and tables from the MLflow store, and an MLflow run that keeps them.
+
+MLflow's UI shows runs one by one; what it cannot do is aggregate seeds with interval
+estimates. This command selects runs (``report.experiment``, ``report.sweep``,
+``report.filter``, ANDed), loads them once into two DataFrames (:func:`load`), and hands only
+those to :mod:`dpnlab.report_figures`, so aggregation and drawing are testable without a
+store. Output: ``curves.png``, ``eta.png``, ``bellman.png``, ``summary.csv``, ``summary.md``
+in ``report.out`` (default ``runs/reports/<timestamp>/``), also logged as artifacts of a run
+of its own in the experiment ``reports``. Bad arguments, a missing store or an empty
+selection are one line on stderr, exit code 2, and nothing written.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from dpnlab.config import ConfigError, ReportConfig
+
+if TYPE_CHECKING:   # pandas, matplotlib, scipy, mlflow are imported once the arguments are good
+    import pandas as pd
+
+REPORTS = "reports"                                   # the experiment of the report runs
+METRIC_KEYS = ("train/avg_reward", "eval/avg_reward", "bellman_error", "demo/avg_reward")
+TRACKING_KEYS = ("uri", "artifacts")                  # tracking.* keys the report reads
+NOTE_KEYS = ("params.note", "params.preset_note", "tags.note", "tags.preset_note")
+
+
+@dataclass
+class Options:
+    report: ReportConfig = field(default_factory=ReportConfig)
+    uri: str | None = None
+    artifacts: str | None = None
+
+
+# ---------------------------------------------------------------------------------- arguments
+def parse_args(argv: list[str]) -> Options:
+    """``key=value`` arguments onto the ``report``/``tracking`` sections of ``conf/config.yaml``.
+
+    Values are taken verbatim (an MLflow filter string is full of quotes and ``=``, which
+    Hydra's override grammar would try to parse); ``report.experiment`` may repeat or hold a
+    comma-separated list. Types are checked by OmegaConf against :class:`ReportConfig`.
+    """
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    base = _defaults()
+    known = [f"report.{k}" for k in ReportConfig.__dataclass_fields__] + [f"tracking.{k}" for k in TRACKING_KEYS]
+    report: dict[str, Any] = {}
+    tracking: dict[str, Any] = {}
+    experiments: list[str] = []
+    for arg in argv:
+        key, eq, value = arg.partition("=")
+        if not eq:
+            raise ConfigError(f"{arg}: expected key=value (keys: {', '.join(known)})")
+        if key not in known:
+            raise ConfigError(f"{key}: unknown key for dpnlab report (known: {', '.join(known)})")
+        section, name = key.split(".", 1)
+        value_or_none = None if value.strip().lower() in ("", "null", "none") else value
+        if key == "report.experiment":
+            experiments += [e.strip() for e in value.split(",") if e.strip()]
+        elif section == "report":
+            report[name] = value_or_none
+        else:
+            tracking[name] = value_or_none
+    if experiments:
+        report["experiment"] = experiments
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(ReportConfig), base["report"], report)
+        cfg: ReportConfig = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", "") or "report"
+        raise ConfigError(f"report.{key}: {str(getattr(err, 'msg', err)).splitlines()[0]}") from None
+    if cfg.threshold is not None and not math.isfinite(cfg.threshold):
+        raise ConfigError(f"report.threshold: must be a finite number, got {cfg.threshold!r}")
+    tracking = {k: base["tracking"].get(k) for k in TRACKING_KEYS} | tracking
+    return Options(cfg, tracking["uri"], tracking["artifacts"])
+
+
+def _defaults() -> dict[str, dict]:
+    """The ``report`` and ``tracking`` sections as ``conf/config.yaml`` sets them (defaults
+    live in conf/ only), composed with Hydra's Compose API as :func:`dpnlab.cli.preflight` does."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf
+
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module="dpnlab_conf", version_base=None):
+            cfg = compose("config")
+        return {k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("report", "tracking")}
+    finally:
+        GlobalHydra.instance().clear()
+
+
+# ---------------------------------------------------------------------------------- selection
+def _client(uri: str):
+    from dpnlab.tracking import Tracker, sqlite_path
+    db = sqlite_path(uri)
+    if db is not None and not db.is_file():   # MlflowClient would create an empty store here
+        raise ConfigError(f"tracking.uri: no MLflow store at {db}")
+    return Tracker(uri, REPORTS).client
+
+
+def _search(client, experiment_ids: list[str], filter_string: str) -> list:
+    """Every active run matching, page by page (MLflow caps one page)."""
+    from mlflow.entities import ViewType
+    runs, token = [], None
+    while True:
+        page = client.search_runs(experiment_ids, filter_string, run_view_type=ViewType.ACTIVE_ONLY,
+                                  max_results=1000, page_token=token)
+        runs += list(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def _sweep_parent(value: str) -> str | None:
+    """``report.sweep`` given as a sweep dir: its parent run id (``parent.json``)."""
+    from dpnlab.commands.common import read_parent
+    parent = read_parent(Path(value)) if Path(value).is_dir() else None
+    return parent["run_id"] if parent else None
+
+
+def select(client, opts: Options) -> list:
+    """The runs of the selection (learning runs only: sweep parents and reports left out)."""
+    from mlflow.exceptions import MlflowException
+    cfg = opts.report
+    if cfg.experiment:
+        ids = []
+        for name in cfg.experiment:
+            exp = client.get_experiment_by_name(name)
+            if exp is None:
+                raise ConfigError(f"report.experiment: no experiment {name!r} in {client.tracking_uri}")
+            ids.append(exp.experiment_id)
+    else:
+        ids = [e.experiment_id for e in client.search_experiments() if e.name != REPORTS]
+    if not ids:
+        return []
+    user = (cfg.filter or "").strip()
+    try:
+        if cfg.sweep:
+            sweep = _sweep_parent(cfg.sweep) or cfg.sweep.replace("'", "")
+            found: dict[str, Any] = {}
+            for tag in ("sweep_id", "mlflow.parentRunId"):
+                where = " and ".join(f for f in (f"tags.`{tag}` = '{sweep}'", user) if f)
+                found |= {r.info.run_id: r for r in _search(client, ids, where)}
+            runs = list(found.values())
+        else:
+            runs = _search(client, ids, user)
+    except MlflowException as err:
+        raise ConfigError(f"report.filter: {str(err.message).splitlines()[0]}") from None
+    runs = [r for r in runs if r.data.tags.get("dpnlab.kind") not in ("sweep", "report")]
+    if cfg.sweep:
+        dirs = {r.data.tags.get("sweep_dir") for r in runs if r.data.tags.get("sweep_dir")}
+        if len(dirs) > 1:   # sweep ids are times of day: another day's sweep can share one
+            print(f"dpnlab: warning: report.sweep={cfg.sweep} matches {len(dirs)} sweep dirs; "
+                  "select one by its parent run id", file=sys.stderr)
+    return runs
+
+
+def _param(r, *names: str) -> Any:
+    for n in names:
+        if n in r.data.params:
+            return r.data.params[n]
+    return None
+
+
+def _state(r) -> str:
+    """One state per run: a divergence (tag) wins, then MLflow's status, then the tag."""
+    status, tags = r.info.status, r.data.tags
+    if tags.get("diverged") or tags.get("status") == "diverged":
+        return "diverged"
+    if status in ("RUNNING", "SCHEDULED"):
+        return "running"
+    if status == "KILLED" or tags.get("status") == "killed":
+        return "killed"
+    if status == "FAILED" or tags.get("status") == "failed":
+        return "failed"
+    return "finished"
+
+
+def load(client, runs: list) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(runs × group keys, state, params, tags) and the long table of metric histories."""
+    import pandas as pd
+    exp_names = {e.experiment_id: e.name for e in client.search_experiments()}
+    rows, hist = [], []
+    for r in runs:
+        row = {"run_id": r.info.run_id, "experiment": exp_names.get(r.info.experiment_id, r.info.experiment_id),
+               "run_name": r.info.run_name, "mlflow_status": r.info.status, "state": _state(r),
+               "task": _param(r, "task.name") or r.data.tags.get("task"),
+               "n_dof": _param(r, "task.n_dof"), "algo": _param(r, "algo.name") or r.data.tags.get("algo"),
+               "init": _param(r, "init.name") or r.data.tags.get("init") or "none",
+               "eta": _param(r, "eta"), "seed": _param(r, "seed"),
+               "diverged": r.data.tags.get("diverged", "")}
+        row |= {f"params.{k}": v for k, v in r.data.params.items()}
+        row |= {f"tags.{k}": v for k, v in r.data.tags.items() if not k.startswith("mlflow.")}
+        row["note"] = next((row[k] for k in NOTE_KEYS if row.get(k) not in (None, "", "None")), None)
+        rows.append(row)
+        for key in METRIC_KEYS:
+            if key in r.data.metrics:
+                hist += [(r.info.run_id, key, m.step, m.value, m.timestamp)
+                         for m in client.get_metric_history(r.info.run_id, key)]
+    table = pd.DataFrame(rows)
+    for col in ("n_dof", "eta", "seed"):
+        table[col] = pd.to_numeric(table[col], errors="coerce")
+    metrics = pd.DataFrame(hist, columns=["run_id", "key", "step", "value", "timestamp"])
+    metrics = metrics.sort_values(["run_id", "key", "step", "timestamp"], kind="stable").reset_index(drop=True)
+    return table, metrics
+
+
+# ---------------------------------------------------------------------------------- output
+def _out_dir(cfg: ReportConfig) -> Path:
+    if cfg.out:
+        return Path(cfg.out)
+    from dpnlab.tracking import runs_root
+    base = runs_root() / "reports" / time.strftime("%Y%m%d-%H%M%S")
+    out, n = base, 1
+    while out.exists():
+        out, n = base.with_name(f"{base.name}-{n}"), n + 1
+    return out
+
+
+def selection_text(opts: Options) -> dict[str, str]:
+    cfg = opts.report
+    threshold = "" if cfg.threshold is None else f"{cfg.threshold:g}"
+    return {"report.experiment": ",".join(cfg.experiment or []) or "(all)", "report.sweep": cfg.sweep or "",
+            "report.filter": cfg.filter or "", "report.threshold": threshold}
+
+
+def write(out: Path, runs: pd.DataFrame, metrics: pd.DataFrame, summary: pd.DataFrame, opts: Options) -> list[Path]:
+    """The figures and the two summary files into ``out``; returns the paths written."""
+    from dpnlab.report_figures import FIGURES, notes
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, draw in FIGURES.items():
+        fig = draw(runs, metrics)
+        fig.savefig(out / name, dpi=110)
+        written.append(out / name)
+    summary.to_csv(out / "summary.csv", index=False)
+    head = [f"# dpnlab report ({len(runs)} runs, {len(summary)} groups)", ""]
+    head += [f"- {k}: `{v}`" for k, v in selection_text(opts).items() if v]
+    if notes(runs):
+        head.append(f"- preset: {notes(runs)}")
+    head += ["- only FINISHED runs are averaged (`seeds`); the others are counted in "
+             "running/failed/killed/diverged", "- intervals: 95 % percentile bootstrap of the mean over seeds", ""]
+    table = summary.to_markdown(index=False, floatfmt=".4g") if len(summary) else "(no groups)"
+    (out / "summary.md").write_text("\n".join(head) + "\n" + table + "\n")
+    written += [out / "summary.csv", out / "summary.md"]
+    return written
+
+
+def log_report(opts: Options, out: Path, n_runs: int) -> str:
+    """A run of its own in the experiment ``reports`` holding every file of ``out``."""
+    from dpnlab.tracking import Tracker, git_commit
+    tracker = Tracker(opts.uri, REPORTS, opts.artifacts)
+    params = selection_text(opts) | {"runs": str(n_runs), "out": str(out.resolve())}
+    run_id = tracker.start(f"report-{out.name}", params, {"dpnlab.kind": "report", "git_commit": git_commit(),
+                                                           "out_dir": str(out.resolve())})
+    try:
+        tracker.log_artifact(out)
+    except Exception:
+        tracker.finish("FAILED")
+        raise
+    tracker.finish("FINISHED")
+    return run_id
+
+
+def _print_summary(summary: pd.DataFrame) -> None:
+    """A short terminal table (the full one is summary.md): one line per group."""
+    import pandas as pd
+
+    from dpnlab import console
+    pm = lambda m, sd: "" if pd.isna(m) else f"{m:+.4g}" + ("" if pd.isna(sd) else f" ± {sd:.2g}")
+    rows = []
+    for r in summary.to_dict("records"):
+        dof = "" if pd.isna(r["n_dof"]) else f" {r['n_dof']}-DOF"
+        init = "+demo" if r["init"] == "demo" else ""
+        others = ", ".join(f"{r[s]} {s}" for s in ("running", "failed", "killed", "diverged") if r[s])
+        rows.append({"group": f"{r['task']}{dof} {r['algo']}{init} η={r['eta']:g}", "seeds": r["seeds"],
+                     "train": pm(r["final_train_mean"], r["final_train_std"]),
+                     "eval": pm(r["final_eval_mean"], r["final_eval_std"]),
+                     "bellman": "" if pd.isna(r["bellman_mean"]) else r["bellman_mean"],
+                     "to threshold": "" if pd.isna(r["samples_to_threshold"]) else int(r["samples_to_threshold"]),
+                     "not finished": others})
+    cols = ["group", "seeds", "train", "eval", "bellman", "to threshold", "not finished"]
+    console.console.print(console.table(f"report: final rewards over finished seeds ({len(rows)} groups)",
+                                        rows, cols))
+
+
+def main(argv: list[str]) -> int:
+    try:
+        opts = parse_args(argv)
+        from dpnlab.tracking import default_uri
+        opts.uri = opts.uri or default_uri()
+        client = _client(opts.uri)
+        selected = select(client, opts)
+        if not selected:
+            raise ConfigError(f"no runs selected ({', '.join(f'{k}={v}' for k, v in selection_text(opts).items() if v)}"
+                              f" in {opts.uri})")
+    except ConfigError as err:
+        print(f"dpnlab: error: {err}", file=sys.stderr)
+        return 2
+    from dpnlab.report_figures import summarize
+    runs, metrics = load(client, selected)
+    summary = summarize(runs, metrics, opts.report.threshold)
+    out = _out_dir(opts.report)
+    write(out, runs, metrics, summary, opts)
+    run_id = log_report(opts, out, len(runs))
+    _print_summary(summary)
+    from dpnlab import console
+    console.console.print(f"report: {out}\nMLflow run {run_id} in experiment '{REPORTS}' at {opts.uri}")
+    return 0
