@@ -40,6 +40,7 @@ system-deps:
 # The main job: reacher 5-DOF, Dueling DPN, the paper's Table 1 with a shorter budget (a few minutes on 2 cores).
 train: $(STAMP)
 	$(BIN)/dpnlab train experiment=quickstart $(ARGS)
+	@echo "see the runs in the MLflow UI: make ui   (or: source $(BIN)/activate && cd runs && mlflow ui)"
 
 # The default (fast) test set; exit code 5 (no tests collected) is a failure, never a pass.
 test: $(STAMP)

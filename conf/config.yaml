@@ -7,6 +7,7 @@ defaults:
   - task: reacher
   - init: none
   - experiment: null
+  - override hydra/job_logging: dpnlab   # libraries' log lines to the job's log file, dpnlab's to the terminal
 
 seed: 0
 eta: 1.0              # η, inverse temperature of the KL-regularised update (the task sets the paper's value)
@@ -50,6 +51,8 @@ hydra:
   callbacks:
     sweep_summary:
       _target_: dpnlab.commands.sweep.SweepSummary
+    capture_warnings:   # warnings.warn -> the job's log file (dpnlab.logs)
+      _target_: dpnlab.logs.CaptureWarnings
 
 demo:
   mode: scripted      # scripted | human   (dpnlab demo)

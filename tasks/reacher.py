@@ -205,7 +205,10 @@ class ReacherEnv(gym.Env):
     Parameters
     ----------
     n_dof: number of links / joints (>= 1); 5*n_dof discrete actions.
-    render_mode: None or ``"rgb_array"`` (an RGB picture at ``render_size`` for people).
+    render_mode: None, ``"rgb_array"`` (:meth:`render` returns an RGB picture at ``render_size``)
+        or ``"human"`` (the picture in a matplotlib window, redrawn after every reset and step,
+        at most ``render_fps`` frames a second; needs a GUI backend of matplotlib, and with a
+        non-interactive one such as Agg it draws off-screen without error).
     obs_size: side of the square grey observation in pixels (>= 16).
     render_size: side of the RGB picture in pixels (>= 16).
     line_width: arm thickness in observation pixels (> 0); scaled for the RGB picture.
@@ -215,7 +218,7 @@ class ReacherEnv(gym.Env):
         ``"-x"`` or ``"-y"`` (see the module docstring for why it matters).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 30}
 
     def __init__(
         self,
@@ -259,6 +262,7 @@ class ReacherEnv(gym.Env):
         self._bg = np.zeros(self.obs_size * self.obs_size, dtype=np.uint8)
         self._bg[self._raster.cross_indices(TARGET, max(1, round(self.obs_size / 42)))] = TARGET_LEVEL
         self._big: _Raster | None = None  # RGB rasteriser, built on first render()
+        self._window = None  # (figure, image) of render_mode="human"
 
         self._fold_joint = self.n_dof // 2
         self.fold_goal = fold_goal(self.n_dof, self.base_angle)
@@ -303,6 +307,8 @@ class ReacherEnv(gym.Env):
                 raise ValueError(f"options.angles: must have {self.n_dof} values, got {angles.shape[0]}")
             self.angles = angles.copy()
         self._joints = forward_kinematics(self.angles, self.base_angle)
+        if self.render_mode == "human":
+            self.render()
         return self._obs(), self._info()
 
     def step(self, action):
@@ -314,6 +320,8 @@ class ReacherEnv(gym.Env):
         self._joints = forward_kinematics(self.angles, self.base_angle)
         x, y = self._joints[-1]
         reward = -(abs(x - TARGET_X) + abs(y - TARGET_Y))
+        if self.render_mode == "human":
+            self.render()
         return self._obs(), float(reward), False, False, self._info()
 
     def render(self):
@@ -321,6 +329,35 @@ class ReacherEnv(gym.Env):
         dark-blue arm, red target cross, grey base; None when render_mode is None."""
         if self.render_mode is None:
             return None
+        if self.render_mode == "human":
+            self._show(self._picture())
+            return None
+        return self._picture()
+
+    def _show(self, img: np.ndarray) -> None:
+        """Draw ``img`` in this env's matplotlib window (created on first use; matplotlib is
+        imported only here, so the env itself needs numpy only)."""
+        import matplotlib.pyplot as plt
+
+        if self._window is None or not plt.fignum_exists(self._window[0].number):
+            fig, ax = plt.subplots(figsize=(4, 4), num=f"dpnlab Reacher ({self.n_dof} DOF)")
+            ax.set_axis_off()
+            self._window = (fig, ax.imshow(img))
+            plt.show(block=False)
+        else:
+            self._window[1].set_data(img)
+        self._window[0].canvas.draw_idle()
+        plt.pause(1.0 / self.metadata["render_fps"])
+
+    def close(self):
+        if self._window is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._window[0])
+            self._window = None
+
+    def _picture(self) -> np.ndarray:
+        """The (render_size, render_size, 3) uint8 picture of the current state."""
         s = self.render_size
         if self._big is None:
             self._big = _Raster(s, self.n_dof, self.line_width * s / self.obs_size)

@@ -291,8 +291,10 @@ def train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
         from dpnlab import console
         console.print_run_summary(summary)
         uri = summary.get("tracking_uri", "")
-        where = (f"\n  open the UI: dpnlab ui   (or: mlflow ui --backend-store-uri {uri} --workers 1)"
-                 if uri.startswith("sqlite:") else f"\n  see it at {uri}")
+        db = Path(uri.removeprefix("sqlite:///"))   # a bare `mlflow ui` opens ./mlflow.db: run it in db's folder
+        where = (f"\n  see it at {uri}" if not uri.startswith("sqlite:")
+                 else f"\n  open the UI: dpnlab ui   (or: cd {db.parent} && mlflow ui)" if db.name == "mlflow.db"
+                 else f"\n  open the UI: dpnlab ui --uri {uri}")
         if "run_id" in summary and "experiment" in summary:
             console.console.print(f"MLflow run {summary['run_id']} in experiment '{summary['experiment']}' "
                                   f"at {uri}{where}")
@@ -303,4 +305,5 @@ def train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
             keys = ("algo", "eta", "seed")
             summary = {k: OmegaConf.select(dcfg, k if k != "algo" else "algo.name") for k in keys} | summary
             (out / SUMMARY).write_text(json.dumps(summary, indent=1, default=str))
-    return summary
+    from dpnlab.tune import JobResult  # a dict whose float() is the objective (hydra-optuna-sweeper)
+    return JobResult(summary)

@@ -12,7 +12,12 @@ def ui(argv: list[str]) -> int:
     import argparse
 
     from dpnlab.tracking import default_uri, open_store, runs_root, sqlite_path
-    p = argparse.ArgumentParser(prog="dpnlab ui")
+    p = argparse.ArgumentParser(
+        prog="dpnlab ui", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="The MLflow UI on 127.0.0.1 against <cwd>/runs/mlflow.db (one worker, job execution off).",
+        epilog="The plain MLflow command works too: it opens ./mlflow.db, so run it in runs/\n"
+               "  cd runs && mlflow ui     (artifacts resolve: each experiment stores its absolute artifact path)\n"
+               "  cd runs && MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false mlflow ui --workers 1   (lighter)")
     p.add_argument("--port", type=int, default=5000)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--uri", default=None, help="backend store (default: the embedded sqlite store)")
