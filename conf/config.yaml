@@ -6,7 +6,9 @@ defaults:
   - algo: ddpn
   - task: reacher
   - init: none
+  - line: null        # a figure's line = algo × init in one choice (conf/line/, for sweeps)
   - experiment: null
+  - ablation: null    # one change at a time after the preset it changes (conf/ablation/, experiment=ablation_cpu)
   - override hydra/job_logging: dpnlab   # libraries' log lines to the job's log file, dpnlab's to the terminal
 
 seed: 0
@@ -15,6 +17,7 @@ iterations: 16        # I
 device: auto          # auto | cpu | cuda | cuda:N | mps
 threads: 2            # torch intra-op threads (use 1 per job when jobs run in parallel)
 resume: null          # a run dir or an MLflow run id (see README: reliability)
+note: null            # free text logged with the run (the *_cpu presets say what they scale down)
 
 learn:
   episodes: 5         # M   episodes per iteration

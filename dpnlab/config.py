@@ -106,6 +106,7 @@ class Config:
     device: str = "auto"
     threads: int = 2
     resume: Optional[str] = None
+    note: Optional[str] = None   # free text logged as a param: what a preset scales down (shown on report figures)
     learn: LearnConfig = field(default_factory=LearnConfig)
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
