@@ -33,6 +33,11 @@ def only_run(cwd: Path, experiment: str):
     return runs[0]
 
 
+def sweep_jobs(runs: list) -> list:
+    """The jobs' runs of a sweep, without the sweep's own parent run (issue 7)."""
+    return [r for r in runs if r.data.tags.get("dpnlab.kind") != "sweep"]
+
+
 def series(cwd: Path, run) -> dict[str, list[tuple[int, float]]]:
     c = client(cwd)
     return {k: [(m.step, m.value) for m in sorted(c.get_metric_history(run.info.run_id, k), key=lambda m: m.step)]
@@ -106,7 +111,7 @@ def test_divergence_in_a_sweep_leaves_the_other_jobs(tmp_path):
     proc = run_cli(["sweep", *SMOKE, "algo=ddpn", "eta=1,1000"], cwd=tmp_path)
     assert proc.returncode == 1, proc.stderr[-2000:]
     c = client(tmp_path)
-    runs = c.search_runs([c.get_experiment_by_name("smoke").experiment_id])
+    runs = sweep_jobs(c.search_runs([c.get_experiment_by_name("smoke").experiment_id]))
     by_eta = {r.data.params["eta"]: r for r in runs}
     assert by_eta["1.0"].info.status == "FINISHED"
     assert by_eta["1000.0"].info.status == "FAILED" and by_eta["1000.0"].data.tags["status"] == "diverged"
@@ -126,7 +131,7 @@ def test_sweep_with_a_failing_job_keeps_the_others(tmp_path):
                           cwd=tmp_path, env=_fault_env(), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 1, proc.stderr[-3000:]
     c = client(tmp_path)
-    runs = c.search_runs([c.get_experiment_by_name("smoke").experiment_id])
+    runs = sweep_jobs(c.search_runs([c.get_experiment_by_name("smoke").experiment_id]))
     status = {r.data.params["seed"]: r.info.status for r in runs}
     assert status == {"0": "FINISHED", "1": "FAILED", "3": "FINISHED"}
     table = proc.stdout
@@ -141,7 +146,7 @@ def test_killed_job_under_submitit_local_is_isolated_and_marked(tmp_path):
                           cwd=tmp_path, env=_fault_env(), capture_output=True, text=True, timeout=900)
     assert proc.returncode != 0
     c = client(tmp_path)
-    runs = c.search_runs([c.get_experiment_by_name("smoke").experiment_id])
+    runs = sweep_jobs(c.search_runs([c.get_experiment_by_name("smoke").experiment_id]))
     status = {r.data.params["seed"]: r.info.status for r in runs}
     assert status == {"0": "FINISHED", "2": "KILLED", "3": "FINISHED"}
     assert "killed" in proc.stdout

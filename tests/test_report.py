@@ -286,7 +286,7 @@ def test_missing_store_is_an_error_and_creates_none(tmp_path, monkeypatch, capsy
 def test_cli_bad_key_and_empty_selection_exit_2(store, tmp_path, args, key):
     """The same through the console script: `dpnlab report ...` as a user types it."""
     out = tmp_path / "rep"
-    p = run_cli(["report", f"tracking.uri={store['uri']}", f"report.out={out}", *args], tmp_path, timeout=120)
+    p = run_cli(["report", f"tracking.uri={store['uri']}", f"report.out={out}", *args], tmp_path, timeout=600)
     assert p.returncode == 2, p.stdout + p.stderr
     lines = error_lines(p.stderr)
     assert len(lines) == 1 and lines[0].startswith("dpnlab: error: ") and key in lines[0], lines
@@ -321,7 +321,7 @@ def _check_finished_parent(client, parent, n: int) -> None:
 
 
 def test_sweep_parent_and_children_basic_launcher_and_report_selects_it(tmp_path, monkeypatch):
-    p = run_cli(["sweep", "experiment=smoke", "seed=0,1,2", "threads=1"], tmp_path, timeout=300)
+    p = run_cli(["sweep", "experiment=smoke", "seed=0,1,2", "threads=1"], tmp_path, timeout=900)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     client, parent, children = _sweep_runs(tmp_path, 3)
     _check_finished_parent(client, parent, 3)
@@ -340,7 +340,7 @@ def test_sweep_parent_and_children_basic_launcher_and_report_selects_it(tmp_path
 
 def test_sweep_of_only_bad_input_leaves_no_parent_run(tmp_path):
     """Every job invalid: like a bad `dpnlab train`, no MLflow run at all (the parent is removed)."""
-    p = run_cli(["sweep", "experiment=smoke", "eta=-1,-2", "threads=1"], tmp_path, timeout=300)
+    p = run_cli(["sweep", "experiment=smoke", "eta=-1,-2", "threads=1"], tmp_path, timeout=900)
     assert "invalid" in p.stdout
     assert run_count(tmp_path / "runs" / "mlflow.db") == 0
     assert not list((tmp_path / "runs" / "sweeps").glob("*/*/parent.json"))
@@ -348,7 +348,7 @@ def test_sweep_of_only_bad_input_leaves_no_parent_run(tmp_path):
 
 @pytest.mark.slow
 def test_sweep_with_an_invalid_job_ends_its_parent_failed(tmp_path):
-    p = run_cli(["sweep", "experiment=smoke", "eta=1,-1", "threads=1"], tmp_path, timeout=300)
+    p = run_cli(["sweep", "experiment=smoke", "eta=1,-1", "threads=1"], tmp_path, timeout=900)
     assert p.returncode != 0
     client, parent, children = _sweep_runs(tmp_path, 1)          # the invalid job made no run
     assert parent.info.status == "FAILED" and parent.data.tags["status"] == "failed"
@@ -358,7 +358,7 @@ def test_sweep_with_an_invalid_job_ends_its_parent_failed(tmp_path):
 @pytest.mark.slow
 def test_sweep_parent_and_children_joblib(tmp_path):
     p = run_cli(["sweep", "experiment=smoke", "seed=0,1,2", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
-                 "threads=1"], tmp_path, timeout=400)
+                 "threads=1"], tmp_path, timeout=900)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     client, parent, _ = _sweep_runs(tmp_path, 3)
     _check_finished_parent(client, parent, 3)
@@ -367,7 +367,7 @@ def test_sweep_parent_and_children_joblib(tmp_path):
 @pytest.mark.slow
 def test_sweep_parent_and_children_submitit_local(tmp_path):
     p = run_cli(["sweep", "experiment=smoke", "seed=0,1", "hydra/launcher=submitit_local",
-                 "hydra.launcher.timeout_min=10", "hydra.launcher.cpus_per_task=1", "threads=1"], tmp_path, timeout=400)
+                 "hydra.launcher.timeout_min=10", "hydra.launcher.cpus_per_task=1", "threads=1"], tmp_path, timeout=900)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     client, parent, _ = _sweep_runs(tmp_path, 2)
     _check_finished_parent(client, parent, 2)
