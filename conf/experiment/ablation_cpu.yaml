@@ -1,10 +1,11 @@
 # @package _global_
 # One change at a time from Dueling DPN on the 5-DOF reacher, to tell an implementation
-# fault from a budget effect (README, Results). About 25 minutes on 2 CPU cores.
+# fault from a budget effect (README, Results). About 15 minutes on 2 CPU cores.
 # (conf/ablation/ has more variants, e.g. loss_threshold: add them to the list.)
 #   dpnlab sweep experiment=ablation_cpu
 #   dpnlab report report.experiment=ablation_cpu report.by=note
-# Each run: 1 seed, 8 iterations = 1200 samples, U = 3 unless the variant changes it.
+# Each run: 1 seed, 6 iterations = 900 samples, U = 3 unless the variant changes it (the
+# `none` run is the fig6_eta_cpu Dueling DPN run at η = 1, repeated here as the baseline).
 # The paper's values stay the defaults; a variant that reproduces a trend the defaults do not
 # gets a preset of its own, named for what it changes.
 defaults:
@@ -12,7 +13,7 @@ defaults:
   - override /algo: ddpn
   - override /hydra/launcher: joblib
 threads: 1
-iterations: 8
+iterations: 6
 learn:
   epochs: 3
 tracking:

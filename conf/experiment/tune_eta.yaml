@@ -16,6 +16,6 @@ hydra:
     study_name: tune_eta-${task.name}-${algo.name}
     storage:
       _target_: dpnlab.tune.optuna_storage
-      url: sqlite:///${hydra:runtime.cwd}/runs/optuna.db
+      url: sqlite:///${hydra.runtime.cwd}/runs/optuna.db   # absolute: the folder dpnlab was started in
     params:
       eta: tag(log, interval(0.01, 20))
