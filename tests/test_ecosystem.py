@@ -100,7 +100,7 @@ def test_bare_mlflow_ui_in_runs_serves_runs_metrics_and_artifacts(smoke):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 240
+        deadline = time.monotonic() + 600   # minutes on a loaded 2-core machine
         while True:
             try:
                 with urllib.request.urlopen(f"{base}/health", timeout=5) as r:
