@@ -153,7 +153,7 @@ def main() -> None:
                "python": platform.python_version(), "loadavg_start": os.getloadavg()}
     print(f"{machine['cpu']} ({', '.join(machine['flags'])}), torch {torch.__version__}, {args.threads} threads, "
           f"load {machine['loadavg_start'][0]:.1f}; {args.algo}, batch 32, |D|={args.memory}, U={args.epochs}, "
-          f"forward {flops / 1e6:.1f} MFLOP/sample")
+          f"forward {flops / 1e6:.1f} MFLOP/sample", flush=True)
 
     built = {(p, s, v): Variant(v, cfg, s, p, memories) for p in precisions for s in seeds for v in variants}
     for variant in built.values():   # warm-up: first calls pay for vmap tracing, allocator, oneDNN primitives
@@ -162,7 +162,7 @@ def main() -> None:
     for r in range(args.rounds):
         for key, variant in built.items():
             times[key].append(variant())
-        print(f"round {r + 1}/{args.rounds} done")
+        print(f"round {r + 1}/{args.rounds} done", flush=True)
 
     results = []
     for (p, s, v), ts in times.items():

@@ -250,7 +250,7 @@ def test_bf16_is_finite_close_to_fp32_and_learns():
         losses, ref = o16.epoch_losses[s], o32.epoch_losses[s]
         assert all(math.isfinite(v) for v in losses) and losses[-1] < losses[0]
         assert losses[0] - losses[-1] > 0.5 * (ref[0] - ref[-1])    # it learns about as fast as fp32
-        assert o16.losses[s] == pytest.approx(o32.losses[s], rel=0.1)
+        assert o16.losses[s] == pytest.approx(o32.losses[s], rel=0.02)      # measured: 1e-4
         step32, step16 = flat(g32[s].net) - start[s], flat(g16[s].net) - start[s]
-        assert float((step16 - step32).norm() / step32.norm()) < 0.5
+        assert float((step16 - step32).norm() / step32.norm()) < 0.2       # measured: 0.045
         assert not torch.equal(step16, step32)                     # and bf16 did run
