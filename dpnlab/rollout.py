@@ -35,6 +35,9 @@ from dpnlab.config import Config, ConfigError
 KEYS = ("run", "tracking.uri", "seed", "out", "frames", "threads", "device")
 GRADCAM_KEYS = (*KEYS, "target")
 TARGETS = ("action", "margin")   # gradcam: what the heat map explains (see :func:`gradcam_maps`)
+# margin by default: the raw output of Q/P carries a level shared by all actions, which cannot change
+# the greedy choice and which Grad-CAM (positive evidence only) turns into blank maps (seen on DQN/DDPN)
+DEFAULT_TARGET = "margin"
 GIF_MS = 400          # per frame: slow enough to read the reward on each
 STRIP_GAP = 4         # px of white between the strip's frames
 GRID_COLS = 6         # Grad-CAM grid: columns
@@ -75,7 +78,7 @@ def parse_args(argv: Sequence[str], keys: Sequence[str] = KEYS) -> dict[str, str
         if key not in keys:
             raise InputError(f"{key}: unknown key (known: {', '.join(keys)})")
         args[key] = value
-    if args.get("target", "action") not in TARGETS:
+    if args.get("target", DEFAULT_TARGET) not in TARGETS:
         raise InputError(f"target: must be one of {', '.join(TARGETS)}, got {args['target']!r}")
     if not args.get("run"):
         raise InputError("run: required (an MLflow run id, a run dir or a checkpoint file)")
@@ -355,7 +358,7 @@ class ActionMargin:
 
 
 def gradcam_maps(net, observations: Sequence[np.ndarray], actions: Sequence[int],
-                 target: str = "action") -> np.ndarray:
+                 target: str = DEFAULT_TARGET) -> np.ndarray:
     """Grad-CAM of ``actions[k]`` on ``observations[k]`` (uint8 HxWxC), one backward pass for
     all: (K, H, W) float32 in [0, 1], at the observation's size. ``target="action"``: the action's
     output (``ClassifierOutputTarget(a)``); ``"margin"``: :class:`ActionMargin`.
@@ -458,7 +461,7 @@ def _gradcam(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path
         raise InputError(f"run: algo={loaded.cfg.algo.name} acts at random: there is no decision to explain")
     if not ep.actions:
         raise InputError(f"run: the greedy episode of {loaded.state['path']} has no steps")
-    target = args.get("target", "action")
+    target = args.get("target", DEFAULT_TARGET)
     maps = gradcam_maps(agent.net, ep.observations, ep.actions, target)
     blank = int((maps.max(axis=(1, 2)) <= 0).sum())
     if blank:
@@ -467,7 +470,7 @@ def _gradcam(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path
               f"no positive evidence for the chosen action{hint}", file=sys.stderr)
     overlays = [overlay(o, m) for o, m in zip(ep.observations, maps)]
     out.mkdir(parents=True, exist_ok=True)
-    stem = "gradcam" if target == "action" else f"gradcam_{target}"   # both kinds can sit side by side
+    stem = "gradcam" if target == DEFAULT_TARGET else f"gradcam_{target}"   # both kinds can sit side by side
     (out / stem).mkdir(exist_ok=True)
     steps = [_save_png(im, out / stem / f"{stem}_t{k:02d}.png") for k, im in enumerate(overlays)]
     shown = strip_steps(len(overlays), int(args.get("frames", 12)))
@@ -493,7 +496,7 @@ def main(argv: list[str]) -> int:
 
 
 def gradcam_main(argv: list[str]) -> int:
-    """``dpnlab gradcam run=... [target=action|margin] [tracking.uri=] [seed=] [out=] [frames=12]
+    """``dpnlab gradcam run=... [target=margin|action] [tracking.uri=] [seed=] [out=] [frames=12]
     [threads=] [device=]``: one overlay PNG per step at the observation's size, a grid of ``frames`` of
     them, the maps (npz). The layer is the net's last conv (:func:`last_conv`)."""
     return _command(argv, _gradcam, GRADCAM_KEYS)
