@@ -129,8 +129,9 @@ def _quote_hint(overrides: list[str]) -> str:
 def _run_hydra(app, argv: list[str], job_name: str) -> int:
     JobState.started = False
     if any(a in ("-v", "--verbose") for a in argv):   # libraries' log lines on the terminal too (dpnlab.logs)
-        argv = [*(a for a in argv if a not in ("-v", "--verbose")),
-                "++hydra.job_logging.filters.terminal.everything=true"]
+        # first: after an option such as `--cfg job`, Hydra's argparse takes no more overrides
+        argv = ["++hydra.job_logging.filters.terminal.everything=true",
+                *(a for a in argv if a not in ("-v", "--verbose"))]
     flags = [a for a in argv if a in ("--multirun", "-m")]
     if not any(a.startswith("-") and a not in ("--multirun", "-m") for a in argv):
         problem = preflight([a for a in argv if a not in ("--multirun", "-m")], multirun=len(flags) > 0)
