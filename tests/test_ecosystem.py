@@ -244,3 +244,16 @@ def test_optuna_sweep_of_three_smoke_trials_records_child_runs_and_a_best_eta(tm
     finally:
         study.close()
     assert [s for (s,) in states] == ["COMPLETE"] * 3          # resumable: the study is in runs/optuna.db
+
+
+# ------------------------------------------------------------------ -v: more on the terminal
+def test_v_flag_lets_every_logger_through_to_the_terminal(tmp_path):
+    """``-v`` sets the terminal filter of the job logging to pass every logger (the job log
+    file gets everything either way); also after an option such as ``--cfg hydra``."""
+    proc = run_cli(["train", "-v", "experiment=smoke", "--cfg", "hydra"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    job_logging = yaml.safe_load(proc.stdout)["hydra"]["job_logging"]
+    assert job_logging["filters"]["terminal"]["everything"] is True
+    assert job_logging["handlers"]["console"]["filters"] == ["terminal"]
+    plain = yaml.safe_load(run_cli(["train", "experiment=smoke", "--cfg", "hydra"], cwd=tmp_path).stdout)
+    assert plain["hydra"]["job_logging"]["filters"]["terminal"]["everything"] is False
