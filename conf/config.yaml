@@ -67,3 +67,4 @@ report:               # dpnlab report (ignored by train); the selections below a
   filter: null        # an MLflow filter string, e.g. "params.eta = '0.1'"
   out: null           # null = runs/reports/<timestamp>/
   threshold: null     # train/avg_reward level for the summary's samples_to_threshold (null = NaN)
+  by: null            # more group keys besides task/n_dof/algo/init/eta: report.by=learn.gamma,note

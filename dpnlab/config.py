@@ -96,6 +96,7 @@ class ReportConfig:
     filter: Optional[str] = None              # an MLflow search filter string
     out: Optional[str] = None                 # default runs/reports/<timestamp>/
     threshold: Optional[float] = None         # train/avg_reward level for samples_to_threshold
+    by: Optional[list[str]] = None            # more group keys: params (learn.gamma, task.zero_pose) or note
 
 
 @dataclass

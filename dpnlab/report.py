@@ -63,6 +63,8 @@ def parse_args(argv: list[str]) -> Options:
         value_or_none = None if value.strip().lower() in ("", "null", "none") else value
         if key == "report.experiment":
             experiments += [e.strip() for e in value.split(",") if e.strip()]
+        elif key == "report.by":
+            report["by"] = [b.strip() for b in value.split(",") if b.strip()] or None
         elif section == "report":
             report[name] = value_or_none
         else:
@@ -213,6 +215,24 @@ def load(client, runs: list) -> tuple[pd.DataFrame, pd.DataFrame]:
     return table, metrics
 
 
+def split_by(runs: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
+    """``report.by``: more group keys. Each run's values of ``keys`` (a param such as
+    ``learn.gamma`` or ``task.zero_pose``, or ``note``) join its algorithm's label, so that
+    runs of one algorithm that differ in them become separate groups, lines and rows."""
+    if not keys:
+        return runs
+    cols = []
+    for k in keys:
+        col = k if k in runs.columns and not k.startswith(("params.", "tags.")) else f"params.{k}"
+        if col not in runs.columns:
+            raise ConfigError(f"report.by: no run of the selection has a param {k!r}")
+        cols.append((k, col))
+    runs = runs.copy()
+    extra = runs.apply(lambda r: ", ".join(f"{k}={r[c]}" if k != "note" else str(r[c]) for k, c in cols), axis=1)
+    runs["algo"] = runs["algo"].astype(str) + " [" + extra + "]"
+    return runs
+
+
 # ---------------------------------------------------------------------------------- output
 def _out_dir(cfg: ReportConfig) -> Path:
     if cfg.out:
@@ -307,6 +327,11 @@ def main(argv: list[str]) -> int:
         return 2
     from dpnlab.report_figures import summarize
     runs, metrics = load(client, selected)
+    try:
+        runs = split_by(runs, opts.report.by or [])
+    except ConfigError as err:
+        print(f"dpnlab: error: {err}", file=sys.stderr)
+        return 2
     summary = summarize(runs, metrics, opts.report.threshold)
     out = _out_dir(opts.report)
     write(out, runs, metrics, summary, opts)

@@ -159,8 +159,26 @@ def _empty(title: str, runs: pd.DataFrame, why: str) -> Figure:
     return fig
 
 
+COLOURS = {"ddpn": "tab:red", "dpn": "tab:orange", "dueling_dqn": "tab:blue", "dqn": "tab:green",
+           "dqn_episode": "tab:olive", "dueling_dqn_episode": "tab:cyan", "supervised": "tab:purple",
+           "random": "tab:gray"}
+
+
+def _style(label: str) -> dict:
+    """One colour per algorithm (the same in every panel and figure), solid with demos and
+    dashed without: the pairs a reader compares (Figs. 5, 9, 11) sit side by side."""
+    import zlib
+
+    import matplotlib
+    name = label.split(" (n=")[0].split(" η=")[0]
+    algo = name.replace("+demo", "")
+    spare = [c for c in matplotlib.colormaps["tab20"].colors]
+    colour = COLOURS.get(algo, spare[zlib.crc32(algo.encode()) % len(spare)])
+    return {"color": colour, "linestyle": "-" if "+demo" in name else "--"}
+
+
 def _band(ax, curve: pd.DataFrame, label: str) -> None:
-    (line,) = ax.plot(curve["step"], curve["mean"], marker=".", label=label)
+    (line,) = ax.plot(curve["step"], curve["mean"], marker=".", label=label, **_style(label))
     if curve["lo"].notna().any():
         ax.fill_between(curve["step"], curve["lo"], curve["hi"], alpha=0.2, color=line.get_color())
 

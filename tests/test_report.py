@@ -247,6 +247,30 @@ def test_summary_from_hand_built_frames_needs_no_store():
     assert len(draw_curves(runs, metrics).get_axes()) == 2
 
 
+def test_report_by_splits_groups_and_lines_share_colour_by_algo():
+    """``report.by``: runs of one algorithm that differ in a param become separate groups; in
+    the curves, an algorithm keeps one colour, solid with demos and dashed without."""
+    from dpnlab.report import split_by
+    from dpnlab.config import ConfigError
+    runs = pd.DataFrame({"run_id": ["a", "b", "c", "d"], "task": "reacher", "n_dof": 5.0, "algo": "ddpn",
+                         "init": ["none", "none", "none", "demo"], "eta": 1.0, "state": "finished",
+                         "note": None, "params.learn.gamma": ["0.9", "0.99", "0.99", "0.99"]})
+    metrics = pd.DataFrame({"run_id": list("abcd"), "key": "train/avg_reward", "step": 10,
+                            "value": [-1.0, -0.5, -0.7, -0.2]})
+    split = split_by(runs, ["learn.gamma"])
+    s = summarize(split, metrics)
+    got = {(r.algo, r.init): (r.seeds, r.final_train_mean) for r in s.itertuples()}
+    assert got == {("ddpn [learn.gamma=0.9]", "none"): (1, -1.0), ("ddpn [learn.gamma=0.99]", "none"): (2, -0.6),
+                   ("ddpn [learn.gamma=0.99]", "demo"): (1, -0.2)}
+    assert summarize(runs, metrics)["seeds"].tolist() == [1, 3]          # without by: one group per init
+    with pytest.raises(ConfigError, match="report.by"):
+        split_by(runs, ["learn.nothing"])
+    ax = draw_curves(runs, metrics).get_axes()[0]
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    assert lines["ddpn+demo (n=1)"].get_color() == lines["ddpn (n=3)"].get_color()
+    assert (lines["ddpn+demo (n=1)"].get_linestyle(), lines["ddpn (n=3)"].get_linestyle()) == ("-", "--")
+
+
 # ---------------------------------------------------------------------------------- CLI errors
 BAD = [
     (["report.bogus=1"], "report.bogus"),
