@@ -123,7 +123,7 @@ def test_divergence_during_demo_initialisation_marks_the_run_failed(tmp_path):
     from dpnlab.tracking import open_store
     open_store(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")    # no migration lines on stderr
     # η=1e30: exp(η·A) of Eq. 17 overflows at the first minibatch of Algorithm 2
-    proc = run_cli(["train", *SMOKE, "algo=ddpn", "eta=1e30", "init=demo"], cwd=tmp_path)
+    proc = run_cli(["train", *SMOKE, "algo=ddpn", "eta=1e30", "init=demo"], cwd=tmp_path, timeout=900)
     lines = error_lines(proc.stderr)
     assert proc.returncode == 3, proc.stderr[-2000:]
     assert len(lines) == 1 and "diverged during demo initialisation" in lines[0], lines
@@ -135,15 +135,15 @@ def test_divergence_during_demo_initialisation_marks_the_run_failed(tmp_path):
 def test_a_failure_at_the_end_is_not_finished_and_resume_repeats_the_end(tmp_path):
     """A run whose iterations are all checkpointed but whose MLflow run did not end FINISHED
     (the artifact upload failed, a kill during it) is completed by resume, not 'already finished'."""
-    ok = run_cli(["train", *SMOKE, "iterations=1", "hydra.run.dir=runs/r"], cwd=tmp_path)
+    ok = run_cli(["train", *SMOKE, "iterations=1", "hydra.run.dir=runs/r"], cwd=tmp_path, timeout=900)
     assert ok.returncode == 0, ok.stderr[-2000:]
     run = only_run(tmp_path)
     client(tmp_path).set_terminated(run.info.run_id, "FAILED")
-    res = run_cli(["train", "resume=runs/r"], cwd=tmp_path)
+    res = run_cli(["train", "resume=runs/r"], cwd=tmp_path, timeout=900)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "already finished" not in res.stdout
     assert only_run(tmp_path).info.status == "FINISHED"
-    again = run_cli(["train", "resume=runs/r"], cwd=tmp_path)
+    again = run_cli(["train", "resume=runs/r"], cwd=tmp_path, timeout=900)
     assert again.returncode == 0 and "already finished" in again.stdout
 
 
@@ -179,7 +179,7 @@ def test_ui_and_train_started_together_on_a_fresh_store(tmp_path):
     ui = subprocess.Popen([*dpnlab_command(), "ui", "--port", str(_free_port())], cwd=tmp_path, env=cli_env(),
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        res = run_cli(["train", *SMOKE, "iterations=1"], cwd=tmp_path)
+        res = run_cli(["train", *SMOKE, "iterations=1"], cwd=tmp_path, timeout=900)
         assert res.returncode == 0, res.stderr[-3000:]
         assert only_run(tmp_path).info.status == "FINISHED"
         assert ui.poll() is None, ui.stderr.read()[-3000:]
@@ -303,9 +303,9 @@ def test_a_demo_file_that_is_a_directory_is_not_called_missing(tmp_path):
 
 
 def test_usage_with_no_arguments_is_an_error_on_stderr_help_is_stdout(tmp_path):
-    none = run_cli([], cwd=tmp_path)
+    none = run_cli([], cwd=tmp_path, timeout=900)
     assert none.returncode == 2 and "usage: dpnlab" in none.stderr and none.stdout == ""
-    asked = run_cli(["--help"], cwd=tmp_path)
+    asked = run_cli(["--help"], cwd=tmp_path, timeout=900)
     assert asked.returncode == 0 and "usage: dpnlab" in asked.stdout
 
 
