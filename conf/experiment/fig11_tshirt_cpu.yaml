@@ -1,13 +1,13 @@
 # @package _global_
-# Paper Fig. 11 sized for a laptop (about 10 minutes on 2 CPU cores).
+# Paper Fig. 11 sized for a laptop (about 8 minutes on 2 CPU cores).
 #   dpnlab sweep experiment=fig11_tshirt_cpu
-# Scaled down from `fig11_tshirt`: 1 seed (paper: 3 runs), U = 10 (paper: 30). Kept: the
+# Scaled down from `fig11_tshirt`: U = 10 (paper: 30); 3 seeds as the paper's 3 runs. Kept: the
 # paper's 80 demonstrations + 120 samples (3 iterations of M=5, T=8). `line` pairs algo with
 # init: supervised needs demos, random none.
 defaults:
   - override /task: tshirt
   - override /hydra/launcher: joblib
-note: "fig11_tshirt_cpu: 1 seed, U=10 (paper: 3 runs, U=30); 80 demos + 120 samples as in the paper"
+note: "fig11_tshirt_cpu: 3 seeds, U=10 (paper: 3 runs, U=30); 80 demos + 120 samples as in the paper"
 threads: 1
 learn:
   epochs: 10
@@ -18,5 +18,5 @@ hydra:
     n_jobs: 2
   sweeper:
     params:
-      seed: 0
+      seed: 0,1,2
       line: ddpn_demo,dueling_dqn_demo,ddpn,dueling_dqn,supervised,random
