@@ -246,7 +246,8 @@ def draw_eta(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
             pts = [(eta, v.mean(), *interval(v.to_numpy())) for eta, v in final.groupby("eta")["value"]]
             if pts:
                 etas, means, lo, hi = map(np.array, zip(*pts))
-                (line,) = ax.plot(etas, means, marker="o", label=f"{algo}+demo" if init == "demo" else str(algo))
+                label = f"{algo}+demo" if init == "demo" else str(algo)
+                (line,) = ax.plot(etas, means, marker="o", label=label, **_style(label))
                 ax.fill_between(etas, lo, hi, alpha=0.2, color=line.get_color())
         div = here[here["state"] == "diverged"]
         if len(div):
