@@ -170,9 +170,15 @@ def _style(label: str) -> dict:
     import zlib
 
     import matplotlib
-    name = label.split(" (n=")[0].split(" η=")[0]
+    head = label.split(" (n=")[0]
+    name, _, eta = head.partition(" η=")
     algo = name.replace("+demo", "")
-    spare = [c for c in matplotlib.colormaps["tab20"].colors]
+    if eta:   # lines per η (Fig. 6 layout): colour by log η, line style by algorithm
+        shade = min(max((math.log10(float(eta)) + 2.0) / 5.0, 0.0), 1.0)   # η 0.01 .. 1000
+        styles = ("-", "--", ":", "-.")
+        return {"color": matplotlib.colormaps["viridis"](shade),
+                "linestyle": styles[zlib.crc32(name.encode()) % len(styles)]}
+    spare = list(matplotlib.colormaps["tab20"].colors)
     colour = COLOURS.get(algo, spare[zlib.crc32(algo.encode()) % len(spare)])
     return {"color": colour, "linestyle": "-" if "+demo" in name else "--"}
 
