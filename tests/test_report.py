@@ -250,8 +250,8 @@ def test_summary_from_hand_built_frames_needs_no_store():
 def test_report_by_splits_groups_and_lines_share_colour_by_algo():
     """``report.by``: runs of one algorithm that differ in a param become separate groups; in
     the curves, an algorithm keeps one colour, solid with demos and dashed without."""
-    from dpnlab.report import split_by
     from dpnlab.config import ConfigError
+    from dpnlab.report import split_by
     runs = pd.DataFrame({"run_id": ["a", "b", "c", "d"], "task": "reacher", "n_dof": 5.0, "algo": "ddpn",
                          "init": ["none", "none", "none", "demo"], "eta": 1.0, "state": "finished",
                          "note": None, "params.learn.gamma": ["0.9", "0.99", "0.99", "0.99"]})
