@@ -230,7 +230,7 @@ def test_registered_and_truncated_by_time_limit():
         ({"n_dof": True}, "n_dof:"),
         ({"obs_size": 8}, "obs_size:"),
         ({"line_width": 0}, "line_width:"),
-        ({"render_mode": "human"}, "render_mode:"),
+        ({"render_mode": "depth_array"}, "render_mode:"),
         ({"demo_expert_prob": 1.5}, "demo_expert_prob:"),
     ],
 )

@@ -69,7 +69,9 @@ def test_kill_9_mid_iteration_then_resume_equals_uninterrupted(tmp_path):
     assert proc.returncode == -signal.SIGKILL
     killed = only_run(tmp_path, "killed")
     assert killed.info.status == "RUNNING"
-    assert len(series(tmp_path, killed)["train/avg_reward"]) in (1, 2)
+    # 0 when the kill fell between the checkpoint and the metric write (resume logs them from the
+    # checkpoint's history: checked below against the uninterrupted run)
+    assert len(series(tmp_path, killed).get("train/avg_reward", [])) in (0, 1, 2)
 
     res = run_cli(["train", "resume=runs/k"], cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
