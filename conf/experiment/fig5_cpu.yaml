@@ -1,5 +1,5 @@
 # @package _global_
-# Paper Fig. 5 sized for a laptop: about 70 minutes on 2 CPU cores (68 min measured here, 20 runs).
+# Paper Fig. 5 sized for a laptop: about 70 minutes on 2 CPU cores (65 min measured here, 20 runs).
 #   dpnlab sweep experiment=fig5_cpu
 #   dpnlab report report.experiment=fig5_cpu
 # Scaled down from `fig5`: 5 DOF only (paper: 5, 15, 25, 50), 2 seeds (paper: 5),
