@@ -164,7 +164,7 @@ COLOURS = {"ddpn": "tab:red", "dpn": "tab:orange", "dueling_dqn": "tab:blue", "d
            "random": "tab:gray"}
 
 
-def _style(label: str) -> dict:
+def _style(label: str, index: int = 0) -> dict:
     """One colour per algorithm (the same in every panel and figure), solid with demos and
     dashed without: the pairs a reader compares (Figs. 5, 9, 11) sit side by side."""
     import zlib
@@ -178,13 +178,16 @@ def _style(label: str) -> dict:
         styles = ("-", "--", ":", "-.")
         return {"color": matplotlib.colormaps["viridis"](shade),
                 "linestyle": styles[zlib.crc32(name.encode()) % len(styles)]}
+    if " [" in algo:   # report.by variants of one algorithm: one colour per line, in order
+        return {"color": matplotlib.colormaps["tab10"].colors[index % 10],
+                "linestyle": "-" if "+demo" in name else "--"}
     spare = list(matplotlib.colormaps["tab20"].colors)
     colour = COLOURS.get(algo, spare[zlib.crc32(algo.encode()) % len(spare)])
     return {"color": colour, "linestyle": "-" if "+demo" in name else "--"}
 
 
-def _band(ax, curve: pd.DataFrame, label: str) -> None:
-    (line,) = ax.plot(curve["step"], curve["mean"], marker=".", label=label, **_style(label))
+def _band(ax, curve: pd.DataFrame, label: str, index: int = 0) -> None:
+    (line,) = ax.plot(curve["step"], curve["mean"], marker=".", label=label, **_style(label, index))
     if curve["lo"].notna().any():
         ax.fill_between(curve["step"], curve["lo"], curve["hi"], alpha=0.2, color=line.get_color())
 
@@ -217,10 +220,10 @@ def draw_curves(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
         learners = finished(here[~here["algo"].isin(REFERENCE_ALGOS)])
         for row, (metric, what) in enumerate(((TRAIN, "train"), (EVAL, "greedy eval"))):
             ax = axes[row, col]
-            for label, g in _lines(learners):
+            for k, (label, g) in enumerate(_lines(learners)):
                 curve = seed_curve(metrics, metric, g["run_id"])
                 if len(curve):
-                    _band(ax, curve, f"{label} (n={g['run_id'].nunique()})")
+                    _band(ax, curve, f"{label} (n={g['run_id'].nunique()})", k)
             for (name, level), style in zip(levels.items(), ("--", ":")):
                 ax.axhline(level, linestyle=style, color="black" if name.startswith("demo") else "grey",
                            label=name)
@@ -281,11 +284,11 @@ def draw_bellman(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
     fig, axes = _figure(title, runs, 1, len(panels))
     for col, panel in enumerate(panels):
         ax = axes[0, col]
-        for label, g in _lines(finished(_in_panel(runs, panel))):
+        for k, (label, g) in enumerate(_lines(finished(_in_panel(runs, panel)))):
             curve = seed_curve(metrics, BELLMAN, g["run_id"], by_iteration=True)
             curve = curve[curve["step"] <= BELLMAN_ITERATIONS]
             if len(curve):
-                _band(ax, curve, label)
+                _band(ax, curve, label, k)
         ax.set_title(panel_title(panel), fontsize=10)
         ax.set_xlabel("iteration")
         ax.set_ylabel(BELLMAN)
