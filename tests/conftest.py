@@ -60,3 +60,19 @@ def run_count(db: Path) -> int:
 def error_lines(stderr: str) -> list[str]:
     """The non-blank lines of ``stderr``."""
     return [ln for ln in stderr.splitlines() if ln.strip()]
+
+
+def wait_healthy(proc, base: str, seconds: float, poll: float = 0.5) -> None:
+    """Wait until the MLflow server of ``proc`` answers ``/health`` at ``base`` (fail if it exits)."""
+    import time
+    import urllib.request
+    deadline = time.monotonic() + seconds
+    while True:
+        try:
+            with urllib.request.urlopen(f"{base}/health", timeout=5) as r:
+                assert r.status == 200
+                return
+        except OSError:
+            assert proc.poll() is None, proc.stdout.read()
+            assert time.monotonic() < deadline, f"the server at {base} did not come up"
+            time.sleep(poll)

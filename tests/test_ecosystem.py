@@ -19,14 +19,13 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
-import time
 import urllib.parse
 import urllib.request
 from pathlib import Path
 
 import pytest
 import yaml
-from conftest import REPO, cli_env, dpnlab_command, run_cli
+from conftest import REPO, cli_env, dpnlab_command, run_cli, wait_healthy
 
 SMOKE = ["train", "experiment=smoke", "threads=1", "iterations=1"]
 MLFLOW_INFO = "Creating initial MLflow database tables"
@@ -100,16 +99,7 @@ def test_bare_mlflow_ui_in_runs_serves_runs_metrics_and_artifacts(smoke):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 600   # minutes on a loaded 2-core machine
-        while True:
-            try:
-                with urllib.request.urlopen(f"{base}/health", timeout=5) as r:
-                    assert r.status == 200
-                    break
-            except OSError:
-                assert proc.poll() is None, proc.stdout.read()
-                assert time.monotonic() < deadline, "mlflow ui did not come up"
-                time.sleep(1)
+        wait_healthy(proc, base, 600, poll=1)   # minutes on a loaded 2-core machine
         exps = _json(f"{base}/api/2.0/mlflow/experiments/search", {"max_results": 50})["experiments"]
         smoke_exp = [e for e in exps if e["name"] == "smoke"]
         assert smoke_exp, exps

@@ -7,11 +7,10 @@ import os
 import signal
 import socket
 import subprocess
-import time
 import urllib.request
 from pathlib import Path
 
-from conftest import cli_env, dpnlab_command, run_cli
+from conftest import cli_env, dpnlab_command, run_cli, wait_healthy
 
 
 def free_port() -> int:
@@ -28,16 +27,7 @@ def test_ui_serves_the_embedded_store_on_localhost(tmp_path: Path):
                             start_new_session=True)
     try:
         base = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                with urllib.request.urlopen(f"{base}/health", timeout=2) as r:
-                    assert r.status == 200
-                    break
-            except OSError:
-                assert proc.poll() is None, proc.stdout.read()
-                assert time.monotonic() < deadline, "UI did not come up"
-                time.sleep(0.5)
+        wait_healthy(proc, base, 90, poll=0.5)   # minutes on a loaded 2-core machine
         req = urllib.request.Request(f"{base}/api/2.0/mlflow/experiments/search", method="POST",
                                      data=json.dumps({"max_results": 10}).encode(),
                                      headers={"Content-Type": "application/json"})
