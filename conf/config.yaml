@@ -12,6 +12,7 @@ defaults:
   - override hydra/job_logging: dpnlab   # libraries' log lines to the job's log file, dpnlab's to the terminal
 
 seed: 0
+seeds: null           # a list, e.g. seeds=[0,1,2]: train these seeds together in one process (overrides seed)
 eta: 1.0              # η, inverse temperature of the KL-regularised update (the task sets the paper's value)
 iterations: 16        # I
 device: auto          # auto | cpu | cuda | cuda:N | mps
@@ -35,6 +36,7 @@ learn:
   update_every: episode  # step | episode | iteration   (algo sets its own default)
   eval_episodes: 1    # greedy episodes per iteration for eval/avg_reward
   diverge_above: 1.0e6  # |loss|, |P|/|Q| or Bellman error above this (or NaN/inf) stops the run as diverged
+  precision: fp32     # fp32 | bf16 | auto: bf16 autocast for the updates' network passes (fp32 weights and signals)
 
 tracking:
   uri: null           # null = sqlite:///<abs>/runs/mlflow.db ; or http://host:port
@@ -47,10 +49,10 @@ hydra:
     name: train
     chdir: false
   run:
-    dir: runs/hydra/${now:%Y-%m-%d}/${now:%H-%M-%S}-${task.name}-${algo.name}-s${seed}
+    dir: runs/hydra/${now:%Y-%m-%d}/${now:%H-%M-%S}-${task.name}-${algo.name}-${seed_tag:${seed},${seeds}}
   sweep:
     dir: runs/sweeps/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}-${algo.name}-eta${eta}-s${seed}
+    subdir: ${hydra.job.num}-${algo.name}-eta${eta}-${seed_tag:${seed},${seeds}}
   callbacks:
     sweep_summary:
       _target_: dpnlab.commands.sweep.SweepSummary

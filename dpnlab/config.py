@@ -19,6 +19,17 @@ from omegaconf.errors import OmegaConfBaseException
 TASK_META_KEYS = ("name", "env_id", "experiment")
 
 
+def seed_tag(seed: Any, seeds: Any = None) -> str:
+    """``s3`` for one seed, ``s0_1_2`` for a group (``s0-9x10`` for long ones): run dir names."""
+    if not seeds:
+        return f"s{seed}"
+    seeds = list(seeds)
+    return "s" + "_".join(map(str, seeds)) if len(seeds) <= 5 else f"s{seeds[0]}-{seeds[-1]}x{len(seeds)}"
+
+
+OmegaConf.register_new_resolver("seed_tag", seed_tag, replace=True)   # conf/config.yaml: hydra.run.dir
+
+
 class ConfigError(ValueError):
     """A user-facing, one-line configuration problem (the CLI exits with code 2)."""
 
@@ -40,6 +51,7 @@ class LearnConfig:
     update_every: str = "episode"
     eval_episodes: int = 1
     diverge_above: float = 1.0e6
+    precision: str = "fp32"   # fp32 | bf16 | auto: the network passes of the updates (dpnlab.precision)
 
 
 @dataclass
@@ -102,6 +114,7 @@ class ReportConfig:
 @dataclass
 class Config:
     seed: int = 0
+    seeds: Optional[list[int]] = None   # train these seeds together in one process (dpnlab.group)
     eta: float = 1.0
     iterations: int = 16
     device: str = "auto"
@@ -165,6 +178,7 @@ def validate(cfg: DictConfig | dict) -> Config:
     _check(L.optimizer in ("adam", "rmsprop"), "learn.optimizer", "must be adam or rmsprop", L.optimizer)
     _check(L.update_every in ("step", "episode", "iteration"), "learn.update_every",
            "must be step, episode or iteration", L.update_every)
+    _check(L.precision in ("fp32", "bf16", "auto"), "learn.precision", "must be fp32, bf16 or auto", L.precision)
     A = c.algo
     _check(A.operator in ("lse", "boltzmann"), "algo.operator", "must be lse or boltzmann", A.operator)
     _check(A.loss in ("mse", "huber"), "algo.loss", "must be mse or huber", A.loss)

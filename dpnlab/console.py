@@ -43,13 +43,15 @@ class RunProgress:
     def episode(self, index: int, avg_reward: float) -> None:
         self.progress.update(self.ep_task, completed=index + 1, info=f"reward/step {avg_reward:+.4f}")
 
-    def iteration(self, index: int, samples: int, metrics: Mapping[str, float]) -> None:
+    def iteration(self, index: int, samples: int, metrics: Mapping[str, float], label: str | None = None) -> None:
+        """An iteration ended (``label``: which seed of a group)."""
         info = (f"samples {samples}  train {metrics.get('train/avg_reward', math.nan):+.4f}  "
                 f"eval {metrics.get('eval/avg_reward', math.nan):+.4f}")
-        self.progress.update(self.it_task, completed=index + 1, info=info)
+        self.progress.update(self.it_task, completed=index + 1, info=f"{label} {info}" if label else info)
         self.progress.reset(self.ep_task, total=self.episodes, info="")
         if not self.live:
-            console.print(f"{self.title} iteration {index + 1}/{self.iterations}  {info}  "
+            title = f"{self.title} {label}" if label else self.title
+            console.print(f"{title} iteration {index + 1}/{self.iterations}  {info}  "
                           f"loss {metrics.get('loss', math.nan):.4g}  BE {metrics.get('bellman_error', math.nan):.4g}")
 
 
@@ -78,6 +80,12 @@ def print_run_summary(summary: Mapping[str, object]) -> None:
         if k in summary:
             t.add_row(k, _fmt(summary[k]))
     console.print(t)
+
+
+def print_group_summary(rows: list[Mapping[str, object]]) -> None:
+    """A group of seeds (``seeds=[...]``): one row per seed's run."""
+    cols = ["seed", "status", "algo", "eta", "samples", "train/avg_reward", "eval/avg_reward", "minutes", "error"]
+    console.print(table(f"group summary ({len(rows)} seeds)", rows, cols))
 
 
 def print_sweep_summary(rows: list[Mapping[str, object]]) -> None:

@@ -13,7 +13,6 @@ import logging
 import math
 import os
 import tempfile
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,8 +24,10 @@ import torch
 from dpnlab import demos
 from dpnlab.agents import agent_class
 from dpnlab.config import Config, ConfigError
+from dpnlab.group import stackable
 from dpnlab.memory import Memory
 from dpnlab.metrics import Diverged, check_divergence, iteration_metrics
+from dpnlab.precision import resolve_precision
 
 log = logging.getLogger(__name__)
 
@@ -112,85 +113,65 @@ class Run:
         self.memory = Memory(max(capacity, cfg.learn.batch_size), obs_shape)
         self.state = LoopState()
         self.init_loss = math.nan
+        self.precision = self._precision()
+        self._before = copy.deepcopy(self.agent.net)   # own storage (the net's may become a view of a stack)
+        self._group = None
 
-    # ------------------------------------------------------------------ Algorithm 2
+    def _precision(self) -> str:
+        """``learn.precision`` for this run: bf16 needs the stacked update (dpnlab.group.stackable)."""
+        wanted = self.cfg.learn.precision
+        if stackable(self):
+            return resolve_precision(wanted, self.device)
+        if wanted == "bf16":
+            raise ConfigError(f"learn.precision: bf16 runs in Algorithm 1's stacked update; algo={self.cfg.algo.name} "
+                              f"with learn.update_every={self.cfg.learn.update_every} has none (use fp32)")
+        return "fp32"
+
+    # ------------------------------------------------------------------ Algorithms 1 and 2
+    # A run is a group of one seed (dpnlab.group): the same lockstep code trains S seeds.
+    @property
+    def group(self):
+        """This run alone as a :class:`dpnlab.group.Group` (made once: it holds the env stepper)."""
+        if self._group is None:
+            from dpnlab.group import Group
+            self._group = Group([self], precision=self.precision)
+        return self._group
+
     def initialise(self) -> None:
-        """Load the L demonstrations into D and run UpdatePNetwork(θ, θ⁻, D, K)."""
-        if self.demo_batch is None:
-            return
-        self.memory.extend(self.demo_batch)
-        if self.cfg.learn.init_updates > 0:
-            self.init_loss = self.agent.initialise(self.memory, self.cfg.learn.init_updates)
+        """Load the L demonstrations into D and run UpdatePNetwork(θ, θ⁻, D, K) (Algorithm 2)."""
+        diverged = self.group.initialise()
+        if diverged:
+            raise diverged[0]
 
-    # ------------------------------------------------------------------ Algorithm 1
     def run_episode(self, seed: int, greedy: bool, learn: bool, timers: dict) -> float:
         """One episode of at most T steps; returns its mean step reward. ``learn``: store and train."""
-        cfg, env, agent = self.cfg, self.env, self.agent
-        t0 = time.perf_counter()
-        obs, _ = env.reset(seed=seed)
-        timers["env"] += time.perf_counter() - t0
-        total, n = 0.0, 0
-        for _ in range(cfg.learn.steps):
-            a = agent.act(obs, greedy=greedy)
-            t0 = time.perf_counter()
-            nobs, r, term, trunc, info = env.step(a)
-            timers["env"] += time.perf_counter() - t0
-            total, n = total + float(r), n + 1
-            if learn:
-                self.memory.add(obs, a, r, nobs, term)
-                agent.observe()
-                self.state.samples += 1
-                if cfg.learn.update_every == "step":
-                    self._timed_update(timers, agent.learn_step, self.memory)
-            if info.get("unstable"):
-                log.warning("simulation went unstable (episode truncated): %s", info.get("unstable_reason", ""))
-                timers["unstable"] += 1
-            obs = nobs
-            if term or trunc:
-                break
-        return total / max(n, 1)
-
-    @staticmethod
-    def _timed_update(timers: dict, fn, *args) -> None:
-        t0 = time.perf_counter()
-        loss = fn(*args)
-        timers["update"] += time.perf_counter() - t0
-        if loss is not None:
-            timers["losses"].append(loss)
+        out = self.group.episodes([0], [seed], greedy, learn, {0: timers})[0]
+        if "diverged" in timers:
+            raise timers.pop("diverged")
+        return out
 
     def iteration(self, progress=None) -> dict[str, float]:
         """One iteration: M episodes (updating per episode/step/iteration), one greedy eval, metrics.
 
         Raises :class:`Diverged` (with the iteration number) when learning blows up."""
-        try:
-            return self._iteration(progress)
-        except Diverged as err:
-            err.iteration = err.iteration or self.state.iteration + 1
-            raise
+        out = self.group.iteration(progress)[0]
+        if isinstance(out, Diverged):
+            raise out
+        return out
 
-    def _iteration(self, progress=None) -> dict[str, float]:
-        cfg, st = self.cfg, self.state
-        before = copy.deepcopy(self.agent.net)
+    def begin_iteration(self) -> None:
+        """Before an iteration's first episode: the net to measure it against, a fresh Eq. 18 log."""
+        self._before.load_state_dict(self.agent.net.state_dict())
         self.agent.backup_errors.clear()
-        timers = {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0}
-        rewards = []
-        for m in range(cfg.learn.episodes):
-            rewards.append(self.run_episode(episode_seed(cfg.seed, 0, st.episodes), False, True, timers))
-            st.episodes += 1
-            if cfg.learn.update_every == "episode":
-                self._timed_update(timers, self.agent.update, self.memory, cfg.learn.target_updates)
-            if progress:
-                progress.episode(m, rewards[-1])
-        if cfg.learn.update_every == "iteration":
-            self._timed_update(timers, self.agent.update, self.memory, cfg.learn.target_updates)
-        eval_timers = {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0}
-        evals = [self.run_episode(episode_seed(cfg.seed, 1, st.iteration * cfg.learn.eval_episodes + k),
-                                  True, False, eval_timers) for k in range(cfg.learn.eval_episodes)]
+
+    def end_iteration(self, rewards: list[float], evals: list[float], timers: dict, eval_timers: dict) -> dict:
+        """The iteration's metrics (raises :class:`Diverged` when they blow up); counters advanced."""
+        cfg, st = self.cfg, self.state
         losses = [x for x in timers["losses"] if x is not None and not math.isnan(x)]
         metrics = {"train/avg_reward": float(np.mean(rewards)), "eval/avg_reward": float(np.mean(evals)),
                    "loss": float(np.mean(losses)) if losses else math.nan,
                    "time/env_s": timers["env"], "time/update_s": timers["update"],
-                   **iteration_metrics(self.agent, before, self.memory, cfg.learn.memory)}
+                   **iteration_metrics(self.agent, self._before, self.memory, cfg.learn.memory)}
         if self.cfg.algo.family == "dqn":
             metrics["epsilon"] = self.agent.epsilon()
         if timers["unstable"] + eval_timers["unstable"]:
@@ -226,7 +207,7 @@ class Run:
         return {"format": CHECKPOINT_FORMAT, "algo": self.cfg.algo.name, "env_id": self.cfg.task.env_id,
                 "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)),
                 "n_actions": self.n_actions, "task": self.cfg.task.kwargs, "run_id": run_id,
-                "agent": self.agent.state_dict(), "memory": self.memory.state_dict(),
+                "agent": _own(self.agent.state_dict()), "memory": self.memory.state_dict(),
                 "loop": self.state.__dict__.copy(), "init_loss": self.init_loss,
                 "torch_rng": torch.get_rng_state()}
 
@@ -250,6 +231,18 @@ class Run:
         self.state = LoopState(**state["loop"])
         self.init_loss = state["init_loss"]
         torch.set_rng_state(state["torch_rng"])
+
+
+def _own(state):
+    """Tensors with storage of their own: in a group the nets' parameters are views of the S
+    seeds' stacked tensors, and ``torch.save`` of a view writes its whole storage."""
+    if isinstance(state, torch.Tensor):
+        return state.clone() if state.untyped_storage().nbytes() > state.nbytes else state
+    if isinstance(state, dict):
+        return {k: _own(v) for k, v in state.items()}
+    if isinstance(state, (list, tuple)):
+        return type(state)(_own(v) for v in state)
+    return state
 
 
 def read_checkpoint(path: str | Path) -> dict:

@@ -41,6 +41,8 @@ def check_values(c: Config) -> None:
     """Contradictions and ranges that need only the config."""
     if not 0 <= c.seed <= SEED_MAX:
         raise ConfigError(f"seed: must be in [0, 2**32 - 1], got {c.seed}")
+    if c.seeds is not None:
+        check_seeds(list(c.seeds))
     check_algo_name(c.algo.name, c.algo.family, c.algo.dueling, c.learn.update_every)
     if c.init.demo_file and c.init.name != "demo":
         raise ConfigError(f"init.demo_file: given ({c.init.demo_file}) but init={c.init.name}: "
@@ -54,6 +56,18 @@ def check_values(c: Config) -> None:
         if scheme == "sqlite" and uri.removeprefix("sqlite://").strip("/").split("?")[0] in ("", ":memory:"):
             raise ConfigError(f"tracking.uri: {uri} keeps the run in memory and loses it at exit: "
                               "use a file, sqlite:///<abs path>")
+
+
+def check_seeds(seeds: list[int]) -> None:
+    """``seeds=[...]``: a non-empty list of distinct seeds in numpy's range (each is a run of its own)."""
+    if not seeds:
+        raise ConfigError("seeds: an empty list: give at least one seed (or leave seeds unset and use seed=)")
+    bad = [s for s in seeds if not 0 <= s <= SEED_MAX]
+    if bad:
+        raise ConfigError(f"seeds: must be in [0, 2**32 - 1], got {bad[0]}")
+    dup = sorted({s for s in seeds if seeds.count(s) > 1})
+    if dup:
+        raise ConfigError(f"seeds: seed {dup[0]} appears twice (each seed is one run)")
 
 
 def check_algo_name(name: str, family: str, dueling: bool, update_every: str) -> None:
@@ -143,10 +157,12 @@ def check_memory(cfg: Config, obs_shape: tuple[int, ...] | None) -> None:
         key, capacity = "algo.replay", min(cfg.algo.replay, cfg.total_steps + cfg.learn.demo_samples)
     else:
         key, capacity = "learn.memory", cfg.learn.memory
-    need = capacity * 2 * math.prod(obs_shape)
+    n_seeds = len(cfg.seeds) if cfg.seeds else 1    # a group holds one D per seed
+    need = n_seeds * capacity * 2 * math.prod(obs_shape)
     have = available_memory()
     if have is not None and need > MEMORY_FRACTION * have:
-        raise ConfigError(f"{key}: D needs {_size(need)} ({capacity} transitions × 2 × {math.prod(obs_shape)} B), "
+        per = f"{n_seeds} seeds × " if n_seeds > 1 else ""
+        raise ConfigError(f"{key}: D needs {_size(need)} ({per}{capacity} transitions × 2 × {math.prod(obs_shape)} B), "
                           f"more than the {_size(have)} of memory available, got {capacity}")
 
 

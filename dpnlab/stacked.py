@@ -363,7 +363,7 @@ class StackedAgents:
             self.tparams[name][s].copy_(p[s])
 
     # ---- Algorithm 1
-    def update(self, memories: Sequence[Memory], n_updates: int) -> StackedUpdate:
+    def update(self, memories: Sequence[Memory | None], n_updates: int) -> StackedUpdate:
         """UpdatePNetwork(θ, θ⁻, D, N) for all seeds at once (``dqn.Agent.update`` per seed).
 
         Per seed: N sub-problems, each U epochs of its own shuffles of its own D against its
@@ -371,21 +371,25 @@ class StackedAgents:
         loss is under ``learn.loss_threshold``; then its Bellman error is logged and θ⁻ ← θ.
         Each pass of the loop is one epoch for every seed still at work: a seed that stops a
         sub-problem early just starts its next one (new signals for it alone), and a seed done
-        with all N (or diverged, or stopped) is masked while the others finish. Losses stay on
+        with all N (or diverged, or stopped) is masked while the others finish; a seed whose
+        memory is ``None`` sits this call out (its D may differ in size). Losses stay on
         the device: read once per sub-problem (and per epoch only when a loss threshold is set,
         as the single-seed path does).
         """
         if len(memories) != self.S:
             raise ValueError(f"update: {len(memories)} memories for {self.S} seeds")
-        sizes = {len(m) for m in memories}
+        given = [m for m in memories if m is not None]
+        sizes = {len(m) for m in given}
         if len(sizes) != 1 or 0 in sizes:
             raise ValueError(f"update: every seed's D must hold the same number (>0) of transitions, got {sizes}")
         n = sizes.pop()
-        batches = [m.all() for m in memories]
+        # a seed left out (None) is masked for the whole call; it carries another seed's D as padding
+        skip = {s for s, m in enumerate(memories) if m is None}
+        batches = [(m if m is not None else given[0]).all() for m in memories]
         data = stack_batches(batches).to(self.device)
         U, bs, thr = self.learn.epochs, self.learn.batch_size, float(self.learn.loss_threshold)
         rows = torch.arange(self.S, device=self.device)[:, None]
-        active = [n_updates > 0 and s not in self.stopped for s in range(self.S)]
+        active = [n_updates > 0 and s not in self.stopped and s not in skip for s in range(self.S)]
         sub_done, epochs_done, steps = [0] * self.S, [0] * self.S, [0] * self.S
         need_signal = list(active)
         y_all = torch.zeros(self.S, n, device=self.device)

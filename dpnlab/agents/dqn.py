@@ -163,9 +163,13 @@ class Agent:
         schedule is advanced to its end, so DQN acts ε_end-greedily from the start.
         """
         loss = self.update(memory, n_updates)
+        self.initialised()
+        return loss
+
+    def initialised(self) -> None:
+        """After the initialising UpdatePNetwork (here, or stacked in a group): ε to its end."""
         self.epsilon_offset = int(math.ceil(self.algo.epsilon_fraction * self.total_steps))
         self.backup_errors.clear()   # the demonstrations' backups are not the learner's
-        return loss
 
     # ----------------------------------------------------------------- state (checkpoints)
     def state_dict(self) -> dict:

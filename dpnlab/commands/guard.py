@@ -94,8 +94,8 @@ def interrupted_line(err: KeyboardInterrupt) -> tuple[str, int]:
     code = err.exit_code if isinstance(err, Interrupted) else 130
     run_id, out_dir = getattr(err, "run_id", None), getattr(err, "out_dir", None)
     if run_id:
-        where = f"; resume: dpnlab train resume={out_dir}" if out_dir and (Path(out_dir) / "checkpoint.pt").is_file() \
-            else ""
+        resumable = out_dir and any((Path(out_dir) / f).is_file() for f in ("checkpoint.pt", "group.json"))
+        where = f"; resume: dpnlab train resume={out_dir}" if resumable else ""
         return f"dpnlab: interrupted ({name}): MLflow run {run_id} marked KILLED{where}", code
     return f"dpnlab: interrupted ({name})", code
 

@@ -57,8 +57,10 @@ def report_sweep(sweep_dir: Path) -> list[dict]:
             row = json.loads(summary.read_text()) if summary.is_file() else {"status": "killed"}
         except (OSError, json.JSONDecodeError):
             row = {"status": "unreadable"}
-        if row["status"] == "killed" and started.is_file():
-            _mark_killed(json.loads(started.read_text()))
+        if row["status"] == "killed":   # a single run's job.json, or each seed's of a group
+            for job in [started, *sorted(job_dir.glob(f"seed*/{JOB}"))]:
+                if job.is_file():
+                    _mark_killed(json.loads(job.read_text()))
         if "algo" not in row:
             job_cfg = OmegaConf.load(job_dir / ".hydra" / "config.yaml")
             row |= {"algo": job_cfg.algo.name, "eta": job_cfg.eta, "seed": job_cfg.seed}

@@ -7,6 +7,7 @@ checkpoints at iteration boundaries, the final artifacts); :func:`resolve_resume
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import math
@@ -15,21 +16,18 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from dpnlab.commands.common import JOB, SUMMARY, JobState, explicit_overrides, fail, hydra_tags, output_dir
 from dpnlab.commands.guard import (
-    Phase,
-    PhaseProgress,
     RunBusy,
     discard_own_dir,
-    ended_run,
     interrupted_line,
     run_dir_lock,
 )
 from dpnlab.config import Config, ConfigError, to_flat_params, validate
 from dpnlab.demos import DemoError
-from dpnlab.rollout import save_strip
 
 log = logging.getLogger("dpnlab")
 
@@ -49,24 +47,110 @@ def train(cfg: Config, out_dir: Path | None = None, resume_state: dict | None = 
     out_dir = out_dir or output_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
     with run_dir_lock(out_dir):
-        return _train(cfg, out_dir, resume_state)
+        return _train(cfg, [(cfg, out_dir, resume_state)], single=True)[0]
 
 
-def _train(cfg: Config, out_dir: Path, resume_state: dict | None) -> dict[str, Any]:
+GROUP = "group.json"   # in a group job's dir: {"group", "seeds", "dirs"}; each seed's run lives in seed<s>/
+
+
+def seed_config(cfg: Config, seed: int) -> Config:
+    """One seed of a group: the group's config with ``seed`` set and ``seeds`` unset, so that its
+    checkpoint and MLflow params are those of an ordinary single run (``resume=`` of one seed works)."""
+    c = copy.deepcopy(cfg)
+    c.seed, c.seeds = int(seed), None
+    return c
+
+
+def train_group(cfg: Config, out_dir: Path | None = None,
+                resume_states: dict[int, dict] | None = None) -> list[dict[str, Any]]:
+    """``seeds=[...]``: the seeds trained together (:class:`dpnlab.group.Group`), each its own run.
+
+    Layout: ``<job dir>/group.json`` and one ``<job dir>/seed<s>/`` per seed holding what a
+    single run's dir holds (checkpoint.pt, job.json, summary.json, rollout.png). The MLflow runs
+    carry the tags ``group`` (an id), ``group_seeds`` and ``group_dir``. With ``resume_states``
+    (seed → checkpoint) only those seeds run, continuing where their checkpoints left them.
+    Returns the summaries of every seed of the group (those not run read from their dirs).
+    """
+    import contextlib
+    import uuid
+    out_dir = Path(out_dir or output_dir())
+    out_dir.mkdir(parents=True, exist_ok=True)
+    meta_path = out_dir / GROUP
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {
+        "group": uuid.uuid4().hex[:12], "seeds": list(cfg.seeds), "dirs": [f"seed{s}" for s in cfg.seeds]}
+    meta_path.write_text(json.dumps(meta, indent=1))
+    todo = sorted(resume_states) if resume_states is not None else list(cfg.seeds)
+    specs = [(seed_config(cfg, s), out_dir / f"seed{s}", (resume_states or {}).get(s)) for s in todo]
+    tags = {"group": meta["group"], "group_seeds": ",".join(map(str, meta["seeds"])),
+            "group_dir": str(out_dir.resolve())}
+    with contextlib.ExitStack() as locks:
+        for _, d, _ in specs:
+            d.mkdir(parents=True, exist_ok=True)
+            locks.enter_context(run_dir_lock(d))
+        try:
+            if specs:
+                _train(cfg, specs, single=False, group_tags=tags)
+        except KeyboardInterrupt as err:
+            err.out_dir = out_dir          # the resume hint names the group
+            raise
+    return group_summary(out_dir, cfg)
+
+
+def group_summary(out_dir: Path, cfg: Config) -> list[dict[str, Any]]:
+    """Every seed's summary (from its dir) and the job's own ``summary.json`` for the sweep table:
+    status ``finished`` when every seed finished, else ``diverged``/``failed`` naming the seeds."""
+    meta = json.loads((out_dir / GROUP).read_text())
+    rows = []
+    for s, d in zip(meta["seeds"], meta["dirs"]):
+        try:
+            rows.append(json.loads((out_dir / d / SUMMARY).read_text()))
+        except (OSError, ValueError):
+            rows.append({"status": "failed", "seed": s, "error": "no summary (the seed did not end)"})
+    bad = [r for r in rows if r.get("status") != "finished"]
+    ok = [r for r in rows if r.get("status") == "finished"]
+    job = {"status": "finished" if not bad else ("diverged" if all(r["status"] == "diverged" for r in bad)
+                                                 else "failed"),
+           "algo": cfg.algo.name, "task": cfg.task.name, "eta": cfg.eta, "seed": ",".join(map(str, meta["seeds"])),
+           "seeds": meta["seeds"], "group": meta["group"],
+           "train/avg_reward": float(np.mean([r["train/avg_reward"] for r in ok])) if ok else math.nan,
+           "eval/avg_reward": float(np.mean([r["eval/avg_reward"] for r in ok])) if ok else math.nan,
+           "run_ids": [r.get("run_id") for r in rows], "out_dir": str(out_dir)}
+    if bad:
+        job["error"] = "; ".join(f"seed {r.get('seed')}: {r.get('status')} {r.get('error', '')}".strip() for r in bad)
+    (out_dir / SUMMARY).write_text(json.dumps(job, indent=1, default=str))
+    return rows
+
+
+def _train(cfg: Config, specs: list[tuple[Config, Path, dict | None]], single: bool,
+           group_tags: dict[str, str] | None = None) -> list[dict[str, Any]]:
+    """The runs of ``specs`` (config, output dir, checkpoint or None) as one group; their summaries."""
+    from dpnlab.commands.phases import Member, guarded, run_phases
+    from dpnlab.group import Group
     from dpnlab.loop import Run
-    from dpnlab.tracking import Tracker, runs_root
+    from dpnlab.tracking import runs_root
 
     t_start = time.time()
-    run = Run(cfg, _runs_root(out_dir, resume_state, runs_root()))   # env, demos, agent: ConfigError/DemoError
-    try:   # before any run exists: a store that cannot be opened is one line, not a traceback
-        tracker = Tracker(cfg.tracking.uri, cfg.tracking.experiment or cfg.task.experiment, cfg.tracking.artifacts)
+    runs = [Run(c, _runs_root(d, st, runs_root())) for c, d, st in specs]   # env, demos, agent: ConfigError/DemoError
+    members = [Member(run, _tracker(c), d, st) for run, (c, d, st) in zip(runs, specs)]
+
+    def make_group():
+        return runs[0].group if single else Group(runs, precision=runs[0].precision)
+
+    with guarded(members):          # from here on each run ends FINISHED, FAILED or KILLED
+        run_phases(cfg, members, make_group, single, group_tags)
+    return [_write_summary(m.run.cfg, m.run, m.tracker, m.tracker.run_id, m.out_dir,
+                           "diverged" if m.diverged else "finished", time.time() - t_start,
+                           str(m.diverged) if m.diverged else None) for m in members]
+
+
+def _tracker(cfg: Config):
+    """The run's store entry; a store that cannot be opened is one line, before any run exists."""
+    from dpnlab.tracking import Tracker
+    try:
+        return Tracker(cfg.tracking.uri, cfg.tracking.experiment or cfg.task.experiment, cfg.tracking.artifacts)
     except Exception as err:
         raise ConfigError(f"tracking.uri: cannot open the store {cfg.tracking.uri} "
                           f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
-    phase = Phase()
-    with ended_run(tracker, out_dir, phase):          # from here on the run ends FINISHED, FAILED or KILLED
-        _phases(cfg, run, tracker, out_dir, resume_state, phase)
-    return _write_summary(cfg, run, tracker, tracker.run_id, out_dir, "finished", time.time() - t_start)
 
 
 def _runs_root(out_dir: Path, resume_state: dict | None, default: Path) -> Path:
@@ -80,60 +164,8 @@ def _runs_root(out_dir: Path, resume_state: dict | None, default: Path) -> Path:
         return default
 
 
-def _phases(cfg: Config, run, tracker, out_dir: Path, resume_state: dict | None, phase: Phase) -> None:
-    """Start (or continue) the MLflow run, initialise, iterate, upload: everything inside the guard."""
-    from dpnlab import console
-    from dpnlab.loop import CHECKPOINT
-    from dpnlab.metrics import Diverged
-    from dpnlab.tracking import git_commit
-
-    ckpt = out_dir / CHECKPOINT
-    if resume_state is not None:
-        phase("resume")
-        run.load_checkpoint(resume_state)
-        tracker.attach(resume_state["run_id"])
-        tracker.log_missing(run.state.history)
-    else:
-        name = f"{cfg.algo.name}-eta{cfg.eta:g}-s{cfg.seed}"
-        tags = {"mlflow.source.git.commit": git_commit(), "git_commit": git_commit(), "algo": cfg.algo.name,
-                "task": cfg.task.name, "init": cfg.init.name, "status": "running",
-                "out_dir": str(out_dir.resolve()), **hydra_tags()}
-        tracker.start(name, to_flat_params(cfg), tags)
-        (out_dir / JOB).write_text(json.dumps({"run_id": tracker.run_id, "tracking_uri": tracker.uri,
-                                               "runs_root": str(run.root)}))
-        run.save_checkpoint(ckpt, tracker.run_id)     # iteration 0: a run stopped from here on is resumable
-    run_id = tracker.run_id
-    if run.demo_batch is not None and run.state.iteration == 0 and len(run.memory) == 0:
-        phase("initialisation")                       # Algorithm 2 (again, after a stop during it)
-        try:
-            run.initialise()
-        except Diverged as err:
-            err.iteration = 0
-            raise
-        run.save_checkpoint(ckpt, run_id)
-        init_metrics = {"init/loss": run.init_loss,   # the demonstrator's level: a reference line of the report
-                        "demo/avg_reward": float(run.demo_batch.rewards.float().mean())}
-        tracker.set_tags({"demo_source": str(run.demo_source)})
-        init_metrics = {k: v for k, v in init_metrics.items() if not math.isnan(v)}
-        if init_metrics:
-            tracker.log_metrics(init_metrics, step=0)
-    title = f"{cfg.task.name} {cfg.algo.name} η={cfg.eta:g} seed={cfg.seed}"
-    with console.RunProgress(cfg.iterations, cfg.learn.episodes, title) as bars:
-        progress = PhaseProgress(bars, phase, cfg.learn.episodes)
-        progress.start(run.state.iteration)
-        for i in range(run.state.iteration, cfg.iterations):
-            phase("iteration")
-            metrics = run.iteration(progress)
-            # checkpoint first, then metrics: a kill in between is repaired on resume
-            phase("checkpoint")
-            run.save_checkpoint(ckpt, run_id)
-            tracker.log_metrics(metrics, step=run.state.samples)
-            progress.iteration(i, run.state.samples, metrics)
-    phase("artifacts")
-    _log_artifacts(tracker, run, out_dir)
-
-
-def _write_summary(cfg: Config, run, tracker, run_id: str, out_dir: Path, status: str, seconds: float) -> dict:
+def _write_summary(cfg: Config, run, tracker, run_id: str, out_dir: Path, status: str, seconds: float,
+                   error: str | None = None) -> dict:
     last = run.state.history[-1] if run.state.history else {}
     summary = {"status": status, "algo": cfg.algo.name, "task": cfg.task.name, "eta": cfg.eta,
                "seed": cfg.seed, "samples": run.state.samples,
@@ -141,6 +173,8 @@ def _write_summary(cfg: Config, run, tracker, run_id: str, out_dir: Path, status
                "eval/avg_reward": last.get("eval/avg_reward", math.nan), "best eval": run.state.best_eval,
                "minutes": seconds / 60, "run_id": run_id, "tracking_uri": tracker.uri,
                "experiment": tracker.experiment_name, "out_dir": str(out_dir)}
+    if error:
+        summary["error"] = error
     (out_dir / SUMMARY).write_text(json.dumps(summary, indent=1))
     return summary
 
@@ -148,10 +182,11 @@ def _write_summary(cfg: Config, run, tracker, run_id: str, out_dir: Path, status
 RESUMABLE = {"resume", "iterations", "device", "threads"}   # may change on resume; the rest is the checkpoint's
 
 
-def resolve_resume(cfg: Config, explicit: list[str]) -> tuple[Config, dict]:
+def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tuple[Config, dict]:
     """The checkpoint named by ``resume`` (a run dir, a checkpoint file or an MLflow run id) and
     the config to continue with: the checkpoint's own, except for :data:`RESUMABLE` keys.
-    A key given on the command line that contradicts the checkpoint is an error."""
+    A key given on the command line that contradicts the checkpoint is an error (``seeds``, and
+    with ``group`` ``seed``, are the group's: :func:`resolve_group_resume`)."""
     import re
 
     from dpnlab.loop import read_checkpoint
@@ -182,15 +217,15 @@ def resolve_resume(cfg: Config, explicit: list[str]) -> tuple[Config, dict]:
     now_flat, old_flat = to_flat_params(cfg), to_flat_params(old)
     for item in explicit:
         key = item.lstrip("+~").split("=", 1)[0]
-        if key in RESUMABLE or key.startswith("hydra") or key == "experiment":
-            continue
+        if key in RESUMABLE or key.startswith("hydra") or key in ("experiment", "seeds") or (group and key == "seed"):
+            continue   # seeds (and a group's seed) are the group's, not one seed's
         flat_key = f"{key}.name" if key in ("algo", "task", "init") else key
         if now_flat.get(flat_key) != old_flat.get(flat_key):
             raise ConfigError(f"resume: {key}={now_flat.get(flat_key)} contradicts the checkpoint's "
                               f"{key}={old_flat.get(flat_key)} ({state['path']})")
     if any(item.split("=", 1)[0] == "experiment" for item in explicit):
         preset = [item for item in explicit if item.split("=", 1)[0] == "experiment"][-1]   # the last one wins
-        free = RESUMABLE | {"demo", "report", "note"}     # not part of what a run computes
+        free = RESUMABLE | {"demo", "report", "note", "seeds"} | ({"seed"} if group else set())   # not computed
         for key, value in now_flat.items():
             if key.split(".")[0] in free or key in ("tracking.uri", "tracking.artifacts"):
                 continue
@@ -211,20 +246,27 @@ def resolve_resume(cfg: Config, explicit: list[str]) -> tuple[Config, dict]:
     return old, state
 
 
-def _log_artifacts(tracker, run, out_dir: Path) -> None:
-    from dpnlab.loop import CHECKPOINT
-    hydra_dir = out_dir / ".hydra"
-    if hydra_dir.is_dir():
-        tracker.log_artifact(hydra_dir, ".hydra")
-    if run.cfg.tracking.checkpoint and (out_dir / CHECKPOINT).is_file():
-        tracker.log_artifact(out_dir / CHECKPOINT, "checkpoints")
-    try:
-        frames = run.greedy_frames()
-        strip = out_dir / "rollout.png"
-        save_strip(frames, strip, f"greedy episode — {run.cfg.task.name} {run.cfg.algo.name}")
-        tracker.log_artifact(strip, "figures")
-    except Exception as err:  # a figure must never fail a finished run
-        log.warning("rollout strip not saved: %s", err)
+def resolve_group_resume(cfg: Config, explicit: list[str]) -> tuple[Config, dict[int, dict]] | None:
+    """``resume=<group dir>`` (a dir with ``group.json``): the group's config and the checkpoint
+    of every seed that has not finished (each checked as :func:`resolve_resume` checks one run).
+    None when ``resume`` names no group (a run dir, a checkpoint, an MLflow run id: one run)."""
+    path = Path(str(cfg.resume))
+    if not (path.is_dir() and (path / GROUP).is_file()):
+        return None
+    meta = json.loads((path / GROUP).read_text())
+    states: dict[int, dict] = {}
+    group_cfg = None
+    for seed, d in zip(meta["seeds"], meta["dirs"]):
+        one = copy.deepcopy(cfg)
+        one.resume = str(path / d)
+        old, state = resolve_resume(one, explicit, group=True)
+        group_cfg = group_cfg or old
+        if int(state["loop"]["iteration"]) >= old.iterations and _mlflow_status(old, state["run_id"]) == "FINISHED":
+            continue
+        states[int(seed)] = state
+    group_cfg = copy.deepcopy(group_cfg)
+    group_cfg.seeds, group_cfg.seed, group_cfg.resume = list(meta["seeds"]), int(meta["seeds"][0]), cfg.resume
+    return group_cfg, states
 
 
 def _mlflow_status(cfg: Config, run_id: str) -> str | None:
@@ -236,6 +278,50 @@ def _mlflow_status(cfg: Config, run_id: str) -> str | None:
         return None
 
 
+def _job(cfg: Config, multirun: bool) -> dict[str, Any]:
+    """Resolve ``resume=``, check the environment, train: one run, or a group of seeds."""
+    from dpnlab.preflight_checks import check_environment
+    from dpnlab.tracking import resolve_uri
+    explicit = explicit_overrides()
+    state, states = None, None
+    resumed_group = resolve_group_resume(cfg, explicit) if cfg.resume else None
+    if resumed_group is not None:
+        cfg, states = resumed_group
+    elif cfg.resume:
+        cfg, state = resolve_resume(cfg, explicit)
+    cfg.tracking.uri = resolve_uri(cfg.tracking.uri)   # in the checkpoint: resume works from anywhere
+    check_environment(cfg)
+    if resumed_group is not None:
+        group_dir = Path(str(cfg.resume))
+        if not states:
+            print(f"group {group_dir} already finished: nothing to do")
+        rows = train_group(cfg, out_dir=group_dir, resume_states=states) if states else group_summary(group_dir, cfg)
+        discard_own_dir(multirun)
+        return _group_result(group_dir, rows)
+    if cfg.seeds:
+        out = output_dir()
+        return _group_result(out, train_group(cfg, out_dir=out))
+    if state is not None:
+        done = int(state["loop"]["iteration"])
+        # a run whose last phase (artifacts) was cut off is not finished: resume repeats that phase
+        if done >= cfg.iterations and _mlflow_status(cfg, state["run_id"]) == "FINISHED":
+            print(f"run {state['run_id']} already finished ({done}/{cfg.iterations} iterations): nothing to do")
+            discard_own_dir(multirun)
+            return {"status": "finished", "run_id": state["run_id"]}
+    summary = train(cfg, resume_state=state)
+    if state is not None:
+        discard_own_dir(multirun)   # the resumed run wrote to its own dir, not to this invocation's
+    return summary
+
+
+def _group_result(group_dir: Path, rows: list[dict]) -> dict[str, Any]:
+    """The job's summary of a group (its summary.json) with every seed's row, for the tables."""
+    job = json.loads((group_dir / SUMMARY).read_text())
+    first = next((r for r in rows if "tracking_uri" in r), {})
+    return job | {"group_rows": rows, "tracking_uri": first.get("tracking_uri", ""),
+                  "experiment": first.get("experiment", "")}
+
+
 def train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
     """The ``@hydra.main`` function of ``train`` and ``sweep``: one job.
 
@@ -244,26 +330,9 @@ def train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
     each job's dir for its table)."""
     JobState.started = True
     from dpnlab.metrics import Diverged
-    from dpnlab.preflight_checks import check_environment
-    from dpnlab.tracking import resolve_uri
     multirun = hydra_tags().get("sweep_id") is not None
     try:
-        cfg = validate(dcfg)
-        state = None
-        if cfg.resume:
-            cfg, state = resolve_resume(cfg, explicit_overrides())
-        cfg.tracking.uri = resolve_uri(cfg.tracking.uri)   # in the checkpoint: resume works from anywhere
-        check_environment(cfg)
-        if state is not None:
-            done = int(state["loop"]["iteration"])
-            # a run whose last phase (artifacts) was cut off is not finished: resume repeats that phase
-            if done >= cfg.iterations and _mlflow_status(cfg, state["run_id"]) == "FINISHED":
-                print(f"run {state['run_id']} already finished ({done}/{cfg.iterations} iterations): nothing to do")
-                discard_own_dir(multirun)
-                return {"status": "finished", "run_id": state["run_id"]}
-        summary = train(cfg, resume_state=state)
-        if state is not None:
-            discard_own_dir(multirun)   # the resumed run wrote to its own dir, not to this invocation's
+        summary = _job(validate(dcfg), multirun)
     except (ConfigError, DemoError, RunBusy) as err:
         if not multirun:
             discard_own_dir(multirun)
@@ -287,9 +356,13 @@ def train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
             raise
         log.exception("job failed")
         summary = {"status": "failed", "error": f"{type(err).__name__}: {err}".splitlines()[0]}
+    rows = summary.pop("group_rows", None)
     if not multirun:
         from dpnlab import console
-        console.print_run_summary(summary)
+        if rows is None:
+            console.print_run_summary(summary)
+        else:
+            console.print_group_summary(rows)
         uri = summary.get("tracking_uri", "")
         db = Path(uri.removeprefix("sqlite:///"))   # a bare `mlflow ui` opens ./mlflow.db: run it in db's folder
         where = (f"\n  see it at {uri}" if not uri.startswith("sqlite:")
@@ -298,6 +371,11 @@ def train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
         if "run_id" in summary and "experiment" in summary:
             console.console.print(f"MLflow run {summary['run_id']} in experiment '{summary['experiment']}' "
                                   f"at {uri}{where}")
+        elif rows is not None and summary.get("experiment"):
+            console.console.print(f"MLflow runs of group {summary['group']} (tag group) in experiment "
+                                  f"'{summary['experiment']}' at {uri}{where}")
+        if rows is not None and summary.get("status") != "finished":
+            fail(f"group {summary['group']}: {summary.get('error', summary['status'])}", code=3)
     else:
         out = output_dir()
         out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,216 @@
+"""The phases of tracked runs — start, initialisation, iterations, artifacts — for one run or a
+group of seeds trained together (``seeds=[...]``).
+
+Each seed is a :class:`Member`: its :class:`dpnlab.loop.Run`, its MLflow run (a
+:class:`dpnlab.tracking.Tracker`), its output dir with its checkpoint, and its own guard
+(:func:`dpnlab.commands.guard.ended_run`), so every seed's MLflow run ends with its own true
+status. A seed that diverges ends alone (FAILED, tagged ``diverged`` as a single run is) while
+the others go on; Ctrl-C/SIGTERM or an error ends every open one (KILLED/FAILED). For a single
+run (``single=True``) a divergence is raised at once, as before groups existed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dpnlab.commands.common import JOB, hydra_tags
+from dpnlab.commands.guard import Phase, ended_run
+from dpnlab.config import Config, to_flat_params
+
+log = logging.getLogger("dpnlab")
+
+
+@dataclass
+class Member:
+    """One seed of a job: its run, its store entry, its dir, its guard."""
+
+    run: object                          # dpnlab.loop.Run
+    tracker: object                      # dpnlab.tracking.Tracker
+    out_dir: Path
+    resume_state: dict | None = None
+    phase: Phase = field(default_factory=Phase)
+    guard: object | None = None          # the entered ended_run context
+    diverged: Exception | None = None    # set when the seed ended FAILED by divergence
+
+    @property
+    def seed(self) -> int:
+        return self.run.cfg.seed
+
+    def end(self, exc: BaseException | None = None) -> None:
+        """Leave this member's guard (FINISHED, or with ``exc``: FAILED/KILLED); once."""
+        guard, self.guard = self.guard, None
+        if guard is not None:
+            guard.__exit__(type(exc) if exc else None, exc, exc.__traceback__ if exc else None)
+
+
+@contextmanager
+def guarded(members: Sequence[Member]) -> Iterator[None]:
+    """Every member inside its own :func:`ended_run`; an exception ends all that are still open."""
+    for m in members:
+        m.guard = ended_run(m.tracker, m.out_dir, m.phase)
+        m.guard.__enter__()
+    try:
+        yield
+    except BaseException as exc:
+        for m in members:
+            m.end(exc)
+        raise
+    for m in members:
+        m.end()
+
+
+def run_phases(cfg: Config, members: Sequence[Member], make_group: Callable[[], object], single: bool,
+               group_tags: dict[str, str] | None = None) -> None:
+    """Start (or continue) each member's MLflow run, initialise, iterate, upload."""
+    from dpnlab import console
+    from dpnlab.metrics import Diverged
+
+    for m in members:
+        _start(cfg if single else m.run.cfg, m, group_tags or {})
+    group = make_group()                       # after the checkpoints are loaded: it imports their state
+    try:
+        for i, m in enumerate(members):
+            if m.run.state.iteration >= m.run.cfg.iterations:
+                group.alive[i] = False          # a resumed group whose seed had finished its iterations
+        _initialise(members, group, single)
+        first = min((m.run.state.iteration for m, on in zip(members, group.alive) if on), default=cfg.iterations)
+        title = f"{cfg.task.name} {cfg.algo.name} η={cfg.eta:g} " + (
+            f"seed={members[0].seed}" if single else f"seeds={[m.seed for m in members]}")
+        with console.RunProgress(cfg.iterations, cfg.learn.episodes, title) as bars:
+            progress = _Phases(bars, members, cfg.learn.episodes)
+            bars.start(first)
+            while any(group.alive):
+                _set_phase(members, group, "iteration")
+                outcomes = group.iteration(progress)
+                group.export_state()
+                for i, out in outcomes.items():
+                    m = members[i]
+                    if isinstance(out, Diverged):
+                        _diverged(m, out, single)
+                        continue
+                    m.phase("checkpoint")   # checkpoint first, then metrics: a kill in between is repaired on resume
+                    m.run.save_checkpoint(m.out_dir / _ckpt(), m.tracker.run_id)
+                    m.tracker.log_metrics(out, step=m.run.state.samples)
+                    bars.iteration(m.run.state.iteration - 1, m.run.state.samples, out,
+                                   label=None if single else f"seed={m.seed}")
+                    if m.run.state.iteration >= m.run.cfg.iterations:
+                        group.alive[i] = False
+    finally:
+        group.close()
+    for m in members:
+        if m.diverged is None:
+            m.phase("artifacts")
+            log_artifacts(m.tracker, m.run, m.out_dir)
+            if not single:
+                m.end()
+
+
+def _ckpt() -> str:
+    from dpnlab.loop import CHECKPOINT
+    return CHECKPOINT
+
+
+def _set_phase(members: Sequence[Member], group, name: str) -> None:
+    for m, on in zip(members, group.alive):
+        if on:
+            m.phase(name)
+
+
+class _Phases:
+    """The progress hooks the group calls: the bars, and every live member's phase (after an
+    iteration's last training episode only its greedy evaluation is left)."""
+
+    def __init__(self, bars, members: Sequence[Member], episodes: int):
+        self._bars, self._members, self._episodes = bars, members, episodes
+
+    def episode(self, index: int, avg_reward: float) -> None:
+        self._bars.episode(index, avg_reward)
+        if index + 1 >= self._episodes:
+            for m in self._members:
+                if m.guard is not None:
+                    m.phase("evaluation")
+
+
+def _diverged(m: Member, err: Exception, single: bool) -> None:
+    if single:
+        raise err
+    m.diverged = err
+    where = "during demo initialisation" if err.iteration == 0 else f"at iteration {err.iteration}"
+    print(f"dpnlab: seed {m.seed} diverged {where}: {err.reason} (its MLflow run {m.tracker.run_id} "
+          "marked FAILED; the other seeds go on)", file=sys.stderr)
+    m.end(err)
+
+
+def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
+    """A new MLflow run (params, tags, job.json, the iteration-0 checkpoint), or the resumed one."""
+    from dpnlab.tracking import git_commit
+    run, tracker = m.run, m.tracker
+    if m.resume_state is not None:
+        m.phase("resume")
+        run.load_checkpoint(m.resume_state)
+        tracker.attach(m.resume_state["run_id"])
+        tracker.log_missing(run.state.history)
+        return
+    c = run.cfg
+    name = f"{c.algo.name}-eta{c.eta:g}-s{c.seed}"
+    tags = {"mlflow.source.git.commit": git_commit(), "git_commit": git_commit(), "algo": c.algo.name,
+            "task": c.task.name, "init": c.init.name, "status": "running",
+            "out_dir": str(m.out_dir.resolve()), **hydra_tags(), **group_tags}
+    tracker.start(name, to_flat_params(c), tags)
+    (m.out_dir / JOB).write_text(json.dumps({"run_id": tracker.run_id, "tracking_uri": tracker.uri,
+                                             "runs_root": str(run.root)}))
+    run.save_checkpoint(m.out_dir / _ckpt(), tracker.run_id)   # iteration 0: resumable from here on
+
+
+def _initialise(members: Sequence[Member], group, single: bool) -> None:
+    """Algorithm 2 for the members that have demonstrations and have not been initialised yet
+    (again after a stop during it)."""
+    todo = [i for i, m in enumerate(members) if group.alive[i] and m.run.demo_batch is not None
+            and m.run.state.iteration == 0 and len(m.run.memory) == 0]
+    if not todo:
+        return
+    for i in todo:
+        members[i].phase("initialisation")
+    diverged = group.initialise(todo)
+    group.export_state()
+    for i in todo:
+        m = members[i]
+        if i in diverged:
+            diverged[i].iteration = 0
+            group.drop(i)
+            _diverged(m, diverged[i], single)
+            continue
+        m.run.save_checkpoint(m.out_dir / _ckpt(), m.tracker.run_id)
+        init_metrics = {"init/loss": m.run.init_loss,   # the demonstrator's level: a reference line of the report
+                        "demo/avg_reward": float(m.run.demo_batch.rewards.float().mean())}
+        m.tracker.set_tags({"demo_source": str(m.run.demo_source)})
+        init_metrics = {k: v for k, v in init_metrics.items() if not math.isnan(v)}
+        if init_metrics:
+            m.tracker.log_metrics(init_metrics, step=0)
+
+
+def log_artifacts(tracker, run, out_dir: Path) -> None:
+    """The job's ``.hydra/``, the final checkpoint and the rollout strip, as the run's artifacts."""
+    from dpnlab.loop import CHECKPOINT
+    from dpnlab.rollout import save_strip
+    hydra_dir = out_dir / ".hydra"
+    if not hydra_dir.is_dir() and (out_dir.parent / ".hydra").is_dir():
+        hydra_dir = out_dir.parent / ".hydra"      # a seed of a group: the group job's config
+    if hydra_dir.is_dir():
+        tracker.log_artifact(hydra_dir, ".hydra")
+    if run.cfg.tracking.checkpoint and (out_dir / CHECKPOINT).is_file():
+        tracker.log_artifact(out_dir / CHECKPOINT, "checkpoints")
+    try:
+        frames = run.greedy_frames()
+        strip = out_dir / "rollout.png"
+        save_strip(frames, strip, f"greedy episode — {run.cfg.task.name} {run.cfg.algo.name}")
+        tracker.log_artifact(strip, "figures")
+    except Exception as err:  # a figure must never fail a finished run
+        log.warning("rollout strip not saved: %s", err)

@@ -1,0 +1,279 @@
+"""Algorithm 1 for S seeds of one configuration at once (``seeds=[...]``; one seed is S = 1).
+
+A :class:`Group` holds S :class:`dpnlab.loop.Run` objects — each seed keeps its own env,
+memory D, agent (nets, optimiser state, RNG streams), counters and, in ``dpnlab train``, its
+own MLflow run and checkpoint — and advances them together, one iteration at a time:
+
+* the S envs step in lockstep (:class:`dpnlab.seed_envs.SeedEnvs`: in-process, or one worker
+  process per env for the slow cloth tasks), each agent acting on its own observation;
+* every UpdatePNetwork runs for all seeds in one stacked pass (:class:`dpnlab.stacked.StackedAgents`)
+  when the agents allow it (DQN/DPN families under Algorithm 1's schedules), else seed by seed.
+
+Each seed sees exactly what it would see alone: the same episode seeds
+(:func:`dpnlab.loop.episode_seed` of its own seed), the same order of its RNG draws, the same
+updates (``tests/test_group.py`` checks a 2-seed group against two single runs). A seed that
+diverges is reported and dropped; the others go on (``Group.iteration`` returns the
+:class:`~dpnlab.metrics.Diverged` for it instead of metrics).
+
+``time/env_s`` and ``time/update_s`` of a seed in a group are the group's wall time for that
+phase divided among the seeds that took part: they add up to the process's time.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from dpnlab.agents import dpn, dqn
+from dpnlab.metrics import Diverged
+
+if TYPE_CHECKING:
+    from dpnlab.loop import Run
+
+log = logging.getLogger(__name__)
+
+Outcome = dict[str, float] | Diverged
+
+
+def new_timers() -> dict:
+    return {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0}
+
+
+def stackable(run: Run) -> bool:
+    """Whether a seed's updates can run in the stacked pass: the plain DQN/DPN agents (the
+    baselines' own ``update`` differs) under Algorithm 1's schedules (not DQN's per-step one)."""
+    return type(run.agent) in (dqn.Agent, dpn.Agent) and run.cfg.learn.update_every != "step"
+
+
+class Group:
+    """S runs of one configuration (different seeds) advanced together."""
+
+    def __init__(self, runs: Sequence[Run], precision: str = "fp32", processes: bool | None = None):
+        from dpnlab.loop import make_env
+        from dpnlab.seed_envs import SeedEnvs, wants_processes
+
+        self.runs = list(runs)
+        self.S = len(self.runs)
+        self.cfg = self.runs[0].cfg               # what the seeds share (their own cfg differs in seed only)
+        self.alive = [True] * self.S
+        self.precision = precision
+        self.stacked = None
+        if all(stackable(r) for r in self.runs) and (self.S > 1 or precision != "fp32"):
+            from dpnlab.stacked import StackedAgents
+            self.stacked = StackedAgents([r.agent for r in self.runs], precision=precision)
+        elif precision != "fp32":
+            raise ValueError("precision: bf16 runs in the stacked Algorithm-1 update only")
+        if processes is None:
+            processes = self.S > 1 and wants_processes(self.runs[0].env)
+        if processes:
+            fns: list[Callable] = [functools.partial(make_env, r.cfg) for r in self.runs]
+        else:
+            fns = [(lambda env=r.env: env) for r in self.runs]
+        self.envs = SeedEnvs(fns, processes=processes)
+
+    def close(self) -> None:
+        self.envs.close()
+
+    def live(self) -> list[int]:
+        return [i for i in range(self.S) if self.alive[i]]
+
+    def drop(self, i: int) -> None:
+        """Seed ``i`` diverged: no more episodes or updates for it."""
+        self.alive[i] = False
+        if self.stacked is not None:
+            self.stacked.stop(i)
+
+    # ------------------------------------------------------------------ episodes
+    def episodes(self, idx: list[int], seeds: list[int], greedy: bool, learn: bool,
+                 timers: dict[int, dict]) -> dict[int, float]:
+        """One episode (≤ T steps) of each seed in ``idx``, in lockstep; mean step reward per seed.
+
+        ``learn``: store the transitions (and, under DQN's per-step schedule, take its gradient
+        step). A seed whose per-step update diverges ends its episode and is reported through
+        ``timers[i]["diverged"]``."""
+        cfg = self.cfg
+        all_seeds = [0] * self.S
+        for i, s in zip(idx, seeds):
+            all_seeds[i] = s
+        before = self.envs.seconds
+        obs = self.envs.reset(all_seeds)
+        self._charge_env(idx, timers, before)
+        running = set(idx)
+        total = {i: 0.0 for i in idx}
+        steps = {i: 0 for i in idx}
+        for _ in range(cfg.learn.steps):
+            if not running:
+                break
+            actions: list[int | None] = [None] * self.S
+            for i in sorted(running):
+                actions[i] = self.runs[i].agent.act(obs[i], greedy=greedy)
+            before = self.envs.seconds
+            results = self.envs.step(actions)
+            self._charge_env(sorted(running), timers, before)
+            for i in sorted(running):
+                nobs, r, term, trunc, info = results[i]
+                total[i] += float(r)
+                steps[i] += 1
+                if learn and not self._record(i, obs[i], actions[i], r, nobs, term, timers[i]):
+                    term = True    # diverged in a per-step update: the episode ends here
+                if info.get("unstable"):
+                    log.warning("simulation went unstable (episode truncated): %s", info.get("unstable_reason", ""))
+                    timers[i]["unstable"] += 1
+                obs[i] = nobs
+                if term or trunc:
+                    running.discard(i)
+        return {i: total[i] / max(steps[i], 1) for i in idx}
+
+    def _charge_env(self, idx: list[int], timers: dict[int, dict], before: float) -> None:
+        share = (self.envs.seconds - before) / max(len(idx), 1)
+        for i in idx:
+            timers[i]["env"] += share
+
+    def _record(self, i: int, obs, action: int, reward: float, nobs, term: bool, timers: dict) -> bool:
+        """Store one transition of seed ``i`` (and take DQN's per-step update); False if it diverged."""
+        run = self.runs[i]
+        run.memory.add(obs, action, reward, nobs, term)
+        run.agent.observe()
+        run.state.samples += 1
+        if run.cfg.learn.update_every != "step":
+            return True
+        t0 = time.perf_counter()
+        try:
+            loss = run.agent.learn_step(run.memory)
+        except Diverged as err:
+            timers["diverged"] = err
+            return False
+        finally:
+            timers["update"] += time.perf_counter() - t0
+        if loss is not None:
+            timers["losses"].append(loss)
+        return True
+
+    # ------------------------------------------------------------------ updates
+    def update(self, idx: list[int], n_updates: int, timers: dict[int, dict]) -> dict[int, Diverged]:
+        """UpdatePNetwork(θ, θ⁻, D, N) for the seeds in ``idx``: stacked, or one after another."""
+        if not idx:
+            return {}
+        t0 = time.perf_counter()
+        losses, diverged = self._update(idx, n_updates)
+        share = (time.perf_counter() - t0) / len(idx)
+        for i in idx:
+            timers[i]["update"] += share
+            if i in losses:
+                timers[i]["losses"].append(losses[i])
+        return diverged
+
+    def _update(self, idx: list[int], n_updates: int) -> tuple[dict[int, float], dict[int, Diverged]]:
+        losses: dict[int, float] = {}
+        diverged: dict[int, Diverged] = {}
+        if self.stacked is None:
+            for i in idx:
+                try:
+                    losses[i] = self.runs[i].agent.update(self.runs[i].memory, n_updates)
+                except Diverged as err:
+                    diverged[i] = err
+            return losses, diverged
+        by_size: dict[int, list[int]] = {}
+        for i in idx:   # equal |D| in one pass; sizes differ only when an episode was cut short
+            by_size.setdefault(len(self.runs[i].memory), []).append(i)
+        for members in by_size.values():
+            res = self.stacked.update([self.runs[i].memory if i in members else None for i in range(self.S)],
+                                      n_updates)
+            for i in members:
+                losses[i] = res.losses[i]
+            diverged.update(res.diverged)
+        return losses, diverged
+
+    def initialise(self, idx: list[int] | None = None) -> dict[int, Diverged]:
+        """Algorithm 2 for the seeds ``idx`` (default: every live seed with demonstrations):
+        D ← demos, UpdatePNetwork(θ, θ⁻, D, K). Returns the seeds that diverged doing it."""
+        if idx is None:
+            idx = [i for i in self.live() if self.runs[i].demo_batch is not None]
+        if not idx:
+            return {}
+        for i in idx:
+            self.runs[i].memory.extend(self.runs[i].demo_batch)
+        if self.cfg.learn.init_updates <= 0:
+            return {}
+        if self.stacked is None:
+            diverged = {}
+            for i in idx:
+                try:
+                    self.runs[i].init_loss = self.runs[i].agent.initialise(self.runs[i].memory,
+                                                                           self.cfg.learn.init_updates)
+                except Diverged as err:
+                    diverged[i] = err
+            return diverged
+        losses, diverged = self._update(idx, self.cfg.learn.init_updates)
+        for i in idx:
+            if i not in diverged:
+                self.runs[i].init_loss = losses[i]
+                self.runs[i].agent.initialised()
+        return diverged
+
+    # ------------------------------------------------------------------ Algorithm 1
+    def iteration(self, progress=None) -> dict[int, Outcome]:
+        """One iteration of every live seed: M episodes (updating per episode/step/iteration),
+        the greedy evaluation, the metrics. Seed index → its metrics, or its :class:`Diverged`
+        (numbered with the iteration it happened in)."""
+        from dpnlab.loop import episode_seed
+        cfg = self.cfg
+        idx = self.live()
+        timers = {i: new_timers() for i in idx}
+        failed: dict[int, Diverged] = {}
+        for i in idx:
+            self.runs[i].begin_iteration()
+        rewards: dict[int, list[float]] = {i: [] for i in idx}
+
+        def going() -> list[int]:
+            for i in idx:
+                if "diverged" in timers[i] and i not in failed:
+                    failed[i] = timers[i]["diverged"]
+            return [i for i in idx if i not in failed]
+
+        for m in range(cfg.learn.episodes):
+            now = going()
+            res = self.episodes(now, [episode_seed(self.runs[i].cfg.seed, 0, self.runs[i].state.episodes) for i in now],
+                                False, True, timers)
+            for i in now:
+                rewards[i].append(res[i])
+                self.runs[i].state.episodes += 1
+            if cfg.learn.update_every == "episode":
+                failed.update(self.update(going(), cfg.learn.target_updates, timers))
+            if progress and now:
+                progress.episode(m, float(np.mean([res[i] for i in now])))
+        if cfg.learn.update_every == "iteration":
+            failed.update(self.update(going(), cfg.learn.target_updates, timers))
+        now = going()
+        eval_timers = {i: new_timers() for i in now}
+        evals: dict[int, list[float]] = {i: [] for i in now}
+        for k in range(cfg.learn.eval_episodes):
+            res = self.episodes(now, [episode_seed(self.runs[i].cfg.seed, 1,
+                                                   self.runs[i].state.iteration * cfg.learn.eval_episodes + k)
+                                      for i in now], True, False, eval_timers)
+            for i in now:
+                evals[i].append(res[i])
+        out: dict[int, Outcome] = {}
+        for i in idx:
+            if i in failed:
+                out[i] = failed[i]
+                continue
+            try:
+                out[i] = self.runs[i].end_iteration(rewards[i], evals[i], timers[i], eval_timers[i])
+            except Diverged as err:
+                out[i] = err
+        for i, res in out.items():
+            if isinstance(res, Diverged):
+                res.iteration = res.iteration or self.runs[i].state.iteration + 1
+                self.drop(i)
+        return out
+
+    def export_state(self) -> None:
+        """Before a checkpoint: the stacked optimiser's state back into each agent's optimiser."""
+        if self.stacked is not None:
+            self.stacked.export_optimizer_state()
