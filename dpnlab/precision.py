@@ -1,0 +1,77 @@
+"""``learn.precision``: fp32, bf16 or auto → the precision the network passes run in.
+
+What ``bench/bench_stacked.py`` measured (runs/bench/stacked.json; README, Performance): on a
+Sapphire-Rapids-class Xeon (AMX-BF16, AVX512-BF16), 2 threads, bf16 autocast is faster than
+fp32 per sample once the effective batch is large (several seeds stacked, S ≥ 2), and about
+even at batch 32 (the Nature CNN is overhead-bound there). On CPUs without native bf16 dot
+products (no AMX-BF16, no AVX512-BF16) oneDNN emulates bf16 through fp32 conversions and is
+slower than fp32. On CUDA, bf16 autocast runs on the tensor cores of every GPU that supports
+it (Ampere and later). So ``auto`` means: bf16 on CUDA with bf16 support and on CPUs with
+AMX-BF16 or AVX512-BF16, fp32 everywhere else (MPS included). Master weights, optimiser
+state and the teaching-signal arithmetic stay fp32 in every case (:mod:`dpnlab.stacked`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from dpnlab.config import ConfigError
+
+PRECISIONS = ("fp32", "bf16", "auto")
+#: /proc/cpuinfo flags of CPUs with native bf16 matrix/dot-product instructions.
+CPU_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (first ``flags`` line of /proc/cpuinfo; empty where there is none)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "flags":
+                return set(value.split())
+    except OSError:
+        pass
+    return set()
+
+
+def cpu_has_bf16() -> bool:
+    """True on a CPU with AMX-BF16 or AVX512-BF16 (by /proc/cpuinfo, else torch's capability)."""
+    flags = cpu_flags()
+    if flags:
+        return any(f in flags for f in CPU_BF16_FLAGS)
+    # no /proc/cpuinfo (macOS, Windows): torch's dispatch level; AMX/AVX512-BF16 only as "AVX512_BF16"/"AMX"
+    capability = str(torch.backends.cpu.get_cpu_capability()).upper()
+    return "BF16" in capability or "AMX" in capability
+
+
+def device_has_bf16(device: torch.device) -> tuple[bool, str]:
+    """(native bf16 on ``device``, what it needs when it lacks it: for the error message)."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported()), \
+            "a CUDA GPU with bf16 support (Ampere or later)"
+    if device.type == "cpu":
+        return cpu_has_bf16(), "a CPU with AMX-BF16 or AVX512-BF16"
+    return False, "a CUDA GPU or a CPU with AMX-BF16/AVX512-BF16"
+
+
+def resolve_precision(name: str, device: torch.device) -> str:
+    """``"fp32"`` or ``"bf16"`` for ``learn.precision`` = ``name`` on ``device``.
+
+    ``auto``: bf16 where the benchmark measured it faster (CUDA with bf16 support, CPUs with
+    AMX-BF16/AVX512-BF16), else fp32. ``bf16`` on a device without native bf16 raises
+    :class:`~dpnlab.config.ConfigError` (one line) rather than run an emulation slower than fp32.
+    """
+    if name not in PRECISIONS:
+        raise ConfigError(f"learn.precision: must be one of {', '.join(PRECISIONS)}, got {name!r}")
+    device = torch.device(device)
+    if name == "fp32":
+        return "fp32"
+    ok, needs = device_has_bf16(device)
+    if name == "auto":
+        return "bf16" if ok else "fp32"
+    if not ok:
+        raise ConfigError(f"learn.precision: bf16 needs {needs}; {device.type} here has none "
+                          f"(use learn.precision=fp32 or auto)")
+    return "bf16"
