@@ -24,4 +24,3 @@ hydra:
   sweeper:
     params:
       ablation: epochs_10,none,gamma_0.9,lr_1e-3,demo_default,demo_good
-      seed: 0

@@ -6,8 +6,8 @@ defaults:
   - override /task: tshirt
 tracking:
   experiment: fig11_tshirt
+seeds: [0, 1, 2]   # trained together in one process per job (dpnlab.group)
 hydra:
   sweeper:
     params:
       line: ddpn,ddpn_demo,dueling_dqn,dueling_dqn_demo,dueling_dqn_episode,dueling_dqn_episode_demo,supervised,random
-      seed: range(3)

@@ -13,10 +13,10 @@ learn:
   epochs: 10
 tracking:
   experiment: fig11_tshirt_cpu
+seeds: [0, 1, 2]   # trained together in one process per job (dpnlab.group)
 hydra:
   launcher:
     n_jobs: 2
   sweeper:
     params:
-      seed: 0,1,2
       line: ddpn_demo,dueling_dqn_demo,ddpn,dueling_dqn,supervised,random

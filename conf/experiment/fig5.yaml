@@ -8,10 +8,10 @@ defaults:
   - override /task: reacher
 tracking:
   experiment: fig5
+seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.group)
 hydra:
   sweeper:
     params:
       task.n_dof: 5,15,25,50
       algo: dqn,dueling_dqn,dqn_episode,dueling_dqn_episode,dpn,ddpn
       init: none,demo
-      seed: range(5)

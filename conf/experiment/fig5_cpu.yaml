@@ -15,11 +15,11 @@ learn:
   epochs: 3
 tracking:
   experiment: fig5_cpu
+seeds: [0, 1]   # trained together in one process per job (dpnlab.group)
 hydra:
   launcher:
     n_jobs: 2
   sweeper:
     params:
-      seed: 0,1
       init: none,demo
       algo: ddpn,dpn,dqn,dueling_dqn,dqn_episode

@@ -11,9 +11,9 @@ task:
   n_dof: 15
 tracking:
   experiment: fig5_cpu_15dof
+seeds: [0, 1]   # trained together in one process per job (dpnlab.group)
 hydra:
   sweeper:
     params:
-      seed: 0,1
       init: none
       algo: ddpn,dpn,dqn,dqn_episode

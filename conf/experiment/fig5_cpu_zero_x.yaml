@@ -13,6 +13,5 @@ tracking:
 hydra:
   sweeper:
     params:
-      seed: 0
       init: none
       algo: ddpn,dqn

@@ -5,9 +5,9 @@ defaults:
   - override /task: reacher
 tracking:
   experiment: fig6_eta
+seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.group)
 hydra:
   sweeper:
     params:
       eta: 0.01,0.1,0.5,1.5,3.0,10,20
       algo: dpn,ddpn
-      seed: range(5)

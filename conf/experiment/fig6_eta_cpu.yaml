@@ -20,4 +20,3 @@ hydra:
     params:
       algo: ddpn,dpn
       eta: 0.01,0.03,0.1,0.3,1,1000
-      seed: 0

@@ -6,8 +6,8 @@ defaults:
 iterations: 15
 tracking:
   experiment: fig7_bellman
+seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # trained together in one process per job (dpnlab.group)
 hydra:
   sweeper:
     params:
       algo: dqn,dueling_dqn,dqn_episode,dueling_dqn_episode,dpn,ddpn
-      seed: range(10)

@@ -13,10 +13,10 @@ learn:
   epochs: 3
 tracking:
   experiment: fig7_bellman_cpu
+seeds: [0, 1]   # trained together in one process per job (dpnlab.group)
 hydra:
   launcher:
     n_jobs: 2
   sweeper:
     params:
-      seed: 0,1
       algo: ddpn,dpn,dqn,dueling_dqn,dqn_episode

@@ -21,4 +21,3 @@ hydra:
   sweeper:
     params:
       line: ddpn_demo,dueling_dqn_demo,ddpn,dueling_dqn,supervised,random
-      seed: 0
