@@ -13,12 +13,19 @@ D of --memory transitions per seed) is timed for:
 * ``sequential`` — S single-seed updates one after another: ``Agent.update`` (today's path)
   for fp32; for bf16 (which ``Agent`` lacks) S stacked groups of one seed each;
 * ``vmap`` — the S seeds stacked, ``torch.func.functional_call`` under ``torch.vmap``;
-* ``grouped`` — the S seeds stacked, grouped convolutions + ``baddbmm``.
+* ``grouped`` — the S seeds stacked, grouped convolutions + ``baddbmm``;
+* ``grouped_cl`` — ``grouped`` with activations and conv weights in ``channels_last`` memory;
+* ``grouped_compile`` — ``grouped``'s forward through ``torch.compile`` (inductor, static shapes;
+  its compile time is the warm-up's, reported apart). These two only for S in ``--extra-seeds``
+  (default 5: the case that matters, and compiling every S would not fit the 10 minutes).
 
 "Samples of gradient work" = S·U·|D| minibatch samples per call; the time is the whole
 call, so it includes the teaching-signal passes over D (once per sub-problem) and the Bellman
 error, as a real update does. GFLOP/s counts the training passes only (≈ 3× the forward's
-FLOPs per sample), so it slightly understates the work done.
+FLOPs per sample), so it slightly understates the work done; it is printed beside the CPU's
+peak (bench/common.py ``peak_gflops``: threads × nominal GHz × FLOPs/cycle — 64 for AVX-512
+FMA fp32, 2048 for AMX-BF16). Default |D| = 256 (8 whole minibatches, so a compiled forward
+sees one training shape) and U = 1, to fit ``make bench``'s 10 minutes on 2 busy cores.
 
 Run: ``python bench/bench_stacked.py [--threads 2] [--rounds 3]``; ``--quick`` is a tiny
 setting that checks the script works (written to runs/bench/stacked_quick.json).
@@ -28,42 +35,23 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+import common  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads libgomp)
 import torch
-from torch import nn
+import torch.nn.functional as F
+from common import N_ACTIONS, OBS, describe, filled_memory, machine_info, peak_gflops, setup, write
+from torch import Tensor, nn
 
 from dpnlab.agents import agent_class, dqn
 from dpnlab.config import compose
 from dpnlab.memory import Memory
-from dpnlab.stacked import StackedAgents
+from dpnlab.stacked import StackedAgents, StackedForward
 
-OBS = (84, 84, 1)
-N_ACTIONS = 25   # reacher, 5 DOF
-
-
-def cpu_info() -> dict[str, Any]:
-    """Model name and the flags that decide bf16 speed (AMX, AVX-512 BF16) from /proc/cpuinfo."""
-    model, flags = "", set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and not model:
-                model = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = set(value.split())
-    except OSError:
-        pass
-    wanted = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
-    return {"cpu": model or platform.processor() or "unknown", "flags": [f for f in wanted if f in flags],
-            "cores": os.cpu_count()}
+VARIANTS = ("sequential", "vmap", "grouped", "grouped_cl", "grouped_compile")
 
 
 def forward_flops(net: nn.Module) -> int:
@@ -86,13 +74,33 @@ def forward_flops(net: nn.Module) -> int:
     return total
 
 
-def filled_memory(n: int, seed: int) -> Memory:
-    rng = np.random.default_rng(seed)
-    m = Memory(n, OBS)
-    for _ in range(n):
-        m.add(rng.integers(0, 256, OBS, dtype=np.uint8), int(rng.integers(N_ACTIONS)), float(rng.normal()),
-              rng.integers(0, 256, OBS, dtype=np.uint8), False)
-    return m
+class ChannelsLastForward(StackedForward):
+    """``forward="grouped"`` with activations and conv weights in channels_last (NHWC) memory."""
+
+    def _grouped(self, params: dict[str, Tensor], obs: Tensor) -> Tensor:
+        S, B, H, W, C = obs.shape
+        x = obs.permute(1, 0, 4, 2, 3).reshape(B, S * C, H, W).float().div_(255.0)
+        x = x.contiguous(memory_format=torch.channels_last)
+        for name, conv in zip(self.conv_names, self.convs):
+            w, b = params[name + ".weight"], params[name + ".bias"]
+            w = w.reshape(-1, *w.shape[2:]).contiguous(memory_format=torch.channels_last)
+            x = F.conv2d(x, w, b.reshape(-1), stride=conv.stride, padding=conv.padding, groups=S).relu_()
+        z = x.contiguous().reshape(B, S, -1).transpose(0, 1)   # NCHW order again: nn.Flatten's feature order
+
+        def mlp(name: str) -> Tensor:
+            h = torch.baddbmm(params[f"{name}.0.bias"][:, None], z, params[f"{name}.0.weight"].transpose(1, 2))
+            return torch.baddbmm(params[f"{name}.2.bias"][:, None], h.relu(),
+                                 params[f"{name}.2.weight"].transpose(1, 2))
+
+        if self.dueling:
+            return self._aggregate(mlp("value"), mlp("advantage"))
+        return self._aggregate(None, mlp("out"))
+
+
+def compiled_forward(fwd: StackedForward):
+    """``torch.compile`` (inductor, static shapes) of the grouped forward; a plain callable."""
+    fn = torch.compile(fwd._grouped, dynamic=False)
+    return lambda params, obs: fn(params, obs)
 
 
 class Variant:
@@ -108,7 +116,13 @@ class Variant:
         if name == "sequential" and precision != "fp32":
             self.groups = [StackedAgents([a], precision=precision) for a in made]
         elif name != "sequential":
-            self.groups = [StackedAgents(made, precision=precision, forward=name)]
+            mode = "vmap" if name == "vmap" else "grouped"
+            group = StackedAgents(made, precision=precision, forward=mode)
+            if name == "grouped_cl":
+                group.fwd = ChannelsLastForward(made[0].net, "grouped")
+            elif name == "grouped_compile":
+                group.fwd = compiled_forward(group.fwd)
+            self.groups = [group]
 
     def __call__(self) -> float:
         t0 = time.perf_counter()
@@ -128,71 +142,95 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seeds", default="1,2,5", help="S values, comma-separated")
     ap.add_argument("--precisions", default="fp32,bf16")
-    ap.add_argument("--variants", default="sequential,vmap,grouped")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"any of {', '.join(VARIANTS)}")
+    ap.add_argument("--extra-seeds", default="5", help="S values that also get grouped_cl/grouped_compile")
     ap.add_argument("--algo", default="ddpn")
-    ap.add_argument("--memory", type=int, default=450, help="|D| per seed (Table 1: E=450)")
-    ap.add_argument("--epochs", type=int, default=2, help="U per timed update (Table 1: 80)")
+    ap.add_argument("--memory", type=int, default=256, help="|D| per seed (Table 1: E=450; 256: 8 whole batches)")
+    ap.add_argument("--epochs", type=int, default=1, help="U per timed update (Table 1: 80)")
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds; the median is reported")
     ap.add_argument("--quick", action="store_true", help="tiny setting: checks the script works")
     ap.add_argument("--out", default=None, help="JSON path (default runs/bench/stacked[_quick].json)")
     args = ap.parse_args()
     if args.quick:
-        args.seeds, args.memory, args.epochs, args.rounds = "1,2", 64, 1, 1
-    out = Path(args.out or f"runs/bench/stacked{'_quick' if args.quick else ''}.json")
+        args.seeds, args.extra_seeds, args.memory, args.epochs, args.rounds = "1,2", "2", 64, 1, 1
     seeds = [int(s) for s in args.seeds.split(",")]
+    extra_seeds = {int(s) for s in args.extra_seeds.split(",")}
     precisions, variants = args.precisions.split(","), args.variants.split(",")
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
+    setup(args.threads)
 
     cfg = compose([f"algo={args.algo}", "task=reacher", "task.experiment=bench", "device=cpu",
                    f"threads={args.threads}", "learn.batch_size=32", f"learn.epochs={args.epochs}",
                    f"learn.memory={max(args.memory, 32)}", "learn.loss_threshold=0"])
     memories = [filled_memory(args.memory, 100 + s) for s in range(max(seeds))]
     flops = forward_flops(agent_class(cfg.algo.family)(cfg, OBS, N_ACTIONS, torch.device("cpu"), 1).net)
-    machine = {**cpu_info(), "torch": torch.__version__, "threads": args.threads,
-               "python": platform.python_version(), "loadavg_start": os.getloadavg()}
-    print(f"{machine['cpu']} ({', '.join(machine['flags'])}), torch {torch.__version__}, {args.threads} threads, "
-          f"load {machine['loadavg_start'][0]:.1f}; {args.algo}, batch 32, |D|={args.memory}, U={args.epochs}, "
-          f"forward {flops / 1e6:.1f} MFLOP/sample", flush=True)
+    machine = machine_info(args.threads)
+    peak = peak_gflops(machine, cores=min(args.threads, machine["cores"] or args.threads))
+    print(f"{describe(machine)}; {args.algo}, batch 32, |D|={args.memory}, U={args.epochs}, "
+          f"forward {flops / 1e6:.1f} MFLOP/sample; peak ≈ {peak['fp32_gflops']:.0f} GFLOP/s fp32, "
+          f"{peak['bf16_gflops']:.0f} bf16 ({peak['cores']} cores × {peak['ghz']:.2f} GHz)", flush=True)
 
-    built = {(p, s, v): Variant(v, cfg, s, p, memories) for p in precisions for s in seeds for v in variants}
-    for variant in built.values():   # warm-up: first calls pay for vmap tracing, allocator, oneDNN primitives
-        variant()
+    def wanted(v: str, s: int) -> bool:
+        return v in ("sequential", "vmap", "grouped") or s in extra_seeds
+
+    built = {(p, s, v): Variant(v, cfg, s, p, memories) for p in precisions for s in seeds for v in variants
+             if wanted(v, s)}
+    warmup_s: dict[tuple[str, int, str], float] = {}
+    for key, variant in built.items():   # warm-up: vmap tracing, allocator, oneDNN primitives, compilation
+        warmup_s[key] = variant()
+    print("warm-up done: " + ", ".join(f"{k[2]}/{k[0]}/S={k[1]} {t:.0f}s" for k, t in warmup_s.items()
+                                       if "compile" in k[2]), flush=True)
     times: dict[tuple[str, int, str], list[float]] = {k: [] for k in built}
     for r in range(args.rounds):
-        for key, variant in built.items():
+        order = list(built.items())
+        for key, variant in (order if r % 2 == 0 else order[::-1]):   # alternate the order too
             times[key].append(variant())
-        print(f"round {r + 1}/{args.rounds} done", flush=True)
+        print(f"round {r + 1}/{args.rounds} done ({common.load()['uptime']})", flush=True)
 
     results = []
     for (p, s, v), ts in times.items():
         samples = s * args.epochs * args.memory
         sps = samples / statistics.median(ts)
+        gflops = sps * 3 * flops / 1e9
+        peak_p = peak["fp32_gflops"] if p == "fp32" else peak["bf16_gflops"]
         results.append({"precision": p, "seeds": s, "variant": v, "samples_per_call": samples, "times_s": ts,
-                        "samples_per_s": sps, "train_gflop_per_s": sps * 3 * flops / 1e9})
-    by = {(r["precision"], r["seeds"], r["variant"]): r["samples_per_s"] for r in results}
-    print(f"\n{'prec':5} {'S':>2} " + " ".join(f"{v + ' smp/s':>17}" for v in variants)
-          + "".join(f" {v + '/seq':>12}" for v in variants if v != "sequential"))
+                        "warmup_s": warmup_s[(p, s, v)], "samples_per_s": sps, "train_gflop_per_s": gflops,
+                        "fraction_of_peak": gflops / peak_p if peak_p else None,
+                        "fraction_of_fp32_peak": gflops / peak["fp32_gflops"] if peak["fp32_gflops"] else None})
+    by = {(r["precision"], r["seeds"], r["variant"]): r for r in results}
+    print(f"\n{'prec':5} {'S':>2} {'variant':16} {'samples/s':>10} {'x seq':>6} {'GFLOP/s':>8} {'% peak':>7}")
     for p in precisions:
         for s in seeds:
-            row = f"{p:5} {s:2d} " + " ".join(f"{by[(p, s, v)]:17.0f}" for v in variants)
-            if "sequential" in variants:
-                row += "".join(f" {by[(p, s, v)] / by[(p, s, 'sequential')]:11.2f}x"
-                               for v in variants if v != "sequential")
-            print(row)
+            for v in variants:
+                r = by.get((p, s, v))
+                if r is None:
+                    continue
+                seq = by.get((p, s, "sequential"))
+                rel = f"{r['samples_per_s'] / seq['samples_per_s']:5.2f}x" if seq else "     -"
+                print(f"{p:5} {s:2d} {v:16} {r['samples_per_s']:10.0f} {rel} {r['train_gflop_per_s']:8.1f} "
+                      f"{100 * (r['fraction_of_peak'] or 0):6.1f}%")
+    ratios = {}
     if "fp32" in precisions and "bf16" in precisions:
         for s in seeds:
-            best = {p: max(by[(p, s, v)] for v in variants) for p in ("fp32", "bf16")}
-            print(f"S={s}: best bf16 / best fp32 = {best['bf16'] / best['fp32']:.2f}x")
-    machine["loadavg_end"] = os.getloadavg()
-    out.parent.mkdir(parents=True, exist_ok=True)
+            best = {p: max((by[(p, s, v)] for v in variants if (p, s, v) in by), key=lambda r: r["samples_per_s"])
+                    for p in ("fp32", "bf16")}
+            ratios[s] = {"best_fp32": best["fp32"]["variant"], "best_bf16": best["bf16"]["variant"],
+                         "bf16_over_fp32": best["bf16"]["samples_per_s"] / best["fp32"]["samples_per_s"]}
+            print(f"S={s}: best bf16 ({best['bf16']['variant']}) / best fp32 ({best['fp32']['variant']}) = "
+                  f"{ratios[s]['bf16_over_fp32']:.2f}x")
+    if 1 in seeds and 5 in seeds:
+        for p in precisions:
+            one, five = (max(r["samples_per_s"] for k, r in by.items() if k[0] == p and k[1] == s) for s in (1, 5))
+            ratios[f"{p}_S5_over_S1"] = five / one
+            print(f"{p}: best S=5 / best S=1 samples/s = {five / one:.2f}x")
     settings = {"algo": args.algo, "obs": list(OBS), "n_actions": N_ACTIONS, "batch_size": 32,
                 "memory": args.memory, "epochs": args.epochs, "target_updates": 1, "rounds": args.rounds,
-                "quick": args.quick, "forward_mflop_per_sample": flops / 1e6,
+                "quick": args.quick, "forward_mflop_per_sample": flops / 1e6, "peak": peak,
                 "note": "time = whole UpdatePNetwork call (signal passes + Bellman error included); "
-                        "samples = S*U*|D|; GFLOP/s = training passes only (3x forward)"}
-    out.write_text(json.dumps({"machine": machine, "settings": settings, "results": results}, indent=2))
-    print(f"wrote {out}")
+                        "samples = S*U*|D|; GFLOP/s = training passes only (3x forward); median of rounds; "
+                        "variants alternate within each round, the order reversed every other round"}
+    write("stacked_quick" if args.quick else "stacked",
+          {"machine": machine, "settings": settings, "results": results, "ratios": ratios},
+          Path(args.out) if args.out else None)
 
 
 if __name__ == "__main__":
