@@ -15,8 +15,9 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
+import common  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads libgomp)
 import torch
+from common import describe, filled_memory, machine_info, setup
 
 from dpnlab.agents import agent_class
 from dpnlab.config import compose
@@ -26,15 +27,6 @@ from dpnlab.memory import Memory
 def make_cfg(algo: str, **learn):
     return compose([f"algo={algo}", "task=reacher", "task.experiment=bench",
                     *(f"learn.{k}={v}" for k, v in learn.items())])
-
-
-def filled_memory(n: int, shape=(84, 84, 1), n_actions=25, seed=0) -> Memory:
-    rng = np.random.default_rng(seed)
-    m = Memory(n, shape)
-    for _ in range(n):
-        m.add(rng.integers(0, 256, shape, dtype=np.uint8), int(rng.integers(n_actions)), float(rng.normal()),
-              rng.integers(0, 256, shape, dtype=np.uint8), False)
-    return m
 
 
 def timed_update(algo: str, memory: Memory, epochs: int, precompute: bool) -> tuple[float, int]:
@@ -50,9 +42,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=5, help="U for the timed updates (Table 1 uses 80)")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    memory = filled_memory(450)
-    print(f"torch {torch.__version__}, {args.threads} threads, |D|=450, batch 32, N=2, U={args.epochs}")
+    setup(args.threads)
+    memory = filled_memory(450, seed=0)
+    print(f"{describe(machine_info(args.threads))}; |D|=450, batch 32, N=2, U={args.epochs}")
     rows = []
     for algo in ("dpn", "ddpn"):
         timed_update(algo, memory, 1, True)  # warm-up
