@@ -215,3 +215,23 @@ def test_two_seed_group_runs_and_checkpoints_complete_and_resume_after_kill_9(tm
             assert got[seed].data.metrics[key] == ref_runs[seed].data.metrics[key], (seed, key)
     again = run_cli(["train", "resume=runs/k"], cwd=tmp_path)
     assert again.returncode == 0 and "already finished" in again.stdout
+
+
+@pytest.mark.slow   # ≈ 1 min of CPU (two spawned workers import torch and build MuJoCo cloth)
+def test_cloth_group_steps_its_envs_in_worker_processes_and_equals_single_runs(tmp_path):
+    """The handkerchief (≈0.3 s a step): a group's envs run one per spawned worker (EGL in each),
+    and each seed still collects exactly the episodes it collects alone."""
+    cfg = compose(["task=handkerchief", *BASE, "algo=ddpn", "seeds=[0,1]", "iterations=1",
+                   "learn.episodes=1", "learn.steps=3", "learn.memory=8", "learn.batch_size=4"])
+    runs = [Run(seed_config(cfg, s), tmp_path) for s in cfg.seeds]
+    group = Group(runs)
+    try:
+        assert group.envs.processes                         # auto: cloth envs get a process each
+        out = group.iteration()
+    finally:
+        group.close()
+    for k, seed in enumerate(cfg.seeds):
+        _, ref_hist = _single(cfg, seed, tmp_path)
+        assert out[k]["train/avg_reward"] == ref_hist[0]["train/avg_reward"]
+        assert out[k]["eval/avg_reward"] == ref_hist[0]["eval/avg_reward"]
+        assert runs[k].state.samples == 3
