@@ -32,6 +32,7 @@ Run: ``python bench/bench_sb3.py [--part step|efficiency|both] [--threads 2] [--
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import subprocess
@@ -44,7 +45,7 @@ from typing import Any
 import common  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads libgomp)
 import numpy as np
 import torch
-from common import N_ACTIONS, OBS, ROOT, describe, filled_memory, machine_info, setup, write
+from common import N_ACTIONS, OBS, OUT_DIR, ROOT, describe, filled_memory, machine_info, setup, write
 
 BATCH = 32
 
@@ -243,6 +244,7 @@ def ours_efficiency(algo: str, seeds: list[int], preset: str, extra: list[str]) 
 
 
 def bench_efficiency(args) -> dict[str, Any]:
+    args.partial = None if args.ours_only else f"sb3_efficiency{'_quick' if args.quick else ''}_partial"
     setup(args.threads[0])
     seeds = list(range(args.seeds))
     out: dict[str, Any] = {"settings": {
@@ -257,15 +259,18 @@ def bench_efficiency(args) -> dict[str, Any]:
                        "env step, target copy per 150 samples, ε over half the budget, replay = the whole budget"},
         "threads": args.threads[0]}}
     sb3 = []
-    for s in seeds:
+    for s in seeds if not args.ours_only else []:
         row = sb3_efficiency_seed(s, args.samples, 150)
         sb3.append(row)
         print(f"SB3 DQN seed {s}: final greedy eval {row['final_eval']:.3f}, {row['wall_s']:.0f} s", flush=True)
-    out["sb3_dqn"] = {"seeds": sb3, "final_eval": summary([r["final_eval"] for r in sb3]),
-                      "wall_s": summary([r["wall_s"] for r in sb3])}
-    e = out["sb3_dqn"]["final_eval"]
-    print(f"SB3 DQN: final greedy eval {e['mean']:.3f} ± {e['std']:.3f} over {e['n']} seeds", flush=True)
-    if args.ours:
+        if args.partial:      # after every seed, so that a run cut short keeps what it measured
+            write(args.partial, {**out, "machine": machine_info(1), "sb3_dqn_partial": sb3})
+    if sb3:
+        out["sb3_dqn"] = {"seeds": sb3, "final_eval": summary([r["final_eval"] for r in sb3]),
+                          "wall_s": summary([r["wall_s"] for r in sb3])}
+        e = out["sb3_dqn"]["final_eval"]
+        print(f"SB3 DQN: final greedy eval {e['mean']:.3f} ± {e['std']:.3f} over {e['n']} seeds", flush=True)
+    if args.ours or args.ours_only:
         if not seeds_committed():
             print("--ours: no 'seeds:' commit yet (dpnlab train seeds=[...]); skipped", flush=True)
             out["ours"] = "skipped: no 'seeds:' commit in git log yet"
@@ -290,6 +295,8 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=2400, help="(b) env steps per seed (paper: 80 x 30)")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--ours", action="store_true", help="(b) also dpnlab train seeds=[...] for ddpn and dqn")
+    ap.add_argument("--ours-only", action="store_true",
+                    help="(b) only our runs, merged into an existing sb3_efficiency.json (its SB3 part kept)")
     ap.add_argument("--ours-preset", default="fig5_cpu")
     ap.add_argument("--ours-extra", nargs="*", default=[], help="(b) more overrides for our runs")
     ap.add_argument("--quick", action="store_true", help="tiny setting: checks the script works")
@@ -299,6 +306,8 @@ def main() -> None:
     if args.quick:
         args.steps, args.rounds, args.warmup, args.replay, args.samples, args.seeds = 10, 2, 2, 64, 300, 1
         suffix = "_quick"
+    if args.ours_only:
+        args.part = "efficiency"
     if args.part in ("step", "both"):
         machine = machine_info(args.threads)
         print(describe(machine), flush=True)
@@ -307,7 +316,12 @@ def main() -> None:
         args.threads = [1]
         machine = machine_info(1)
         print(describe(machine), flush=True)
-        write(f"sb3_efficiency{suffix}", {"machine": machine, **bench_efficiency(args)})
+        payload = {"machine": machine, **bench_efficiency(args)}
+        path = OUT_DIR / f"sb3_efficiency{suffix}.json"
+        if args.ours_only and path.exists():
+            old = json.loads(path.read_text())
+            payload = {**old, "ours": payload.get("ours"), "machine_ours": machine}
+        write(f"sb3_efficiency{suffix}", payload)
 
 
 if __name__ == "__main__":
