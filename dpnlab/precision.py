@@ -1,14 +1,17 @@
 """``learn.precision``: fp32, bf16 or auto → the precision the network passes run in.
 
-What ``bench/bench_stacked.py`` measured (runs/bench/stacked.json; README, Performance): on a
-Sapphire-Rapids-class Xeon (AMX-BF16, AVX512-BF16), 2 threads, bf16 autocast is faster than
-fp32 per sample once the effective batch is large (several seeds stacked, S ≥ 2), and about
-even at batch 32 (the Nature CNN is overhead-bound there). On CPUs without native bf16 dot
-products (no AMX-BF16, no AVX512-BF16) oneDNN emulates bf16 through fp32 conversions and is
-slower than fp32. On CUDA, bf16 autocast runs on the tensor cores of every GPU that supports
-it (Ampere and later). So ``auto`` means: bf16 on CUDA with bf16 support and on CPUs with
-AMX-BF16 or AVX512-BF16, fp32 everywhere else (MPS included). Master weights, optimiser
-state and the teaching-signal arithmetic stay fp32 in every case (:mod:`dpnlab.stacked`).
+What was measured (DESIGN.md "Performance notes", issue 8; a Sapphire-Rapids-class Xeon with
+AMX-BF16 and AVX512-BF16, 2 threads, idle, DPN net, one gradient step per 32 samples): batch
+32 fp32 29 ms vs bf16 autocast 26-29 ms (about even: the Nature CNN is overhead-bound there);
+batch 128 fp32 16.6 vs bf16 11.0 ms; batch 512 fp32 12.9 vs bf16 8.5 ms: bf16 ≈ 1.5× faster
+once the effective batch is large (several seeds stacked). ``bench/bench_stacked.py``
+re-measures it per S (runs/bench/stacked.json). Without native bf16 dot products (no
+AMX-BF16, no AVX512-BF16) oneDNN emulates bf16 through fp32 conversions, slower than fp32
+(not measured here: no such CPU at hand). On CUDA bf16 autocast runs on the tensor cores of
+the GPUs that support it (Ampere and later; not measured here either). So ``auto`` means:
+bf16 on CUDA with bf16 support and on CPUs with AMX-BF16 or AVX512-BF16, fp32 everywhere else
+(MPS included). Master weights, optimiser state and the teaching-signal arithmetic stay fp32
+in every case (:mod:`dpnlab.stacked`).
 """
 
 from __future__ import annotations
