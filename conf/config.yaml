@@ -37,6 +37,7 @@ learn:
   eval_episodes: 1    # greedy episodes per iteration for eval/avg_reward
   diverge_above: 1.0e6  # |loss|, |P|/|Q| or Bellman error above this (or NaN/inf) stops the run as diverged
   precision: fp32     # fp32 | bf16 | auto: bf16 autocast for the updates' network passes (fp32 weights and signals)
+  stack: auto         # auto | off | vmap | grouped: a group's updates in one stacked pass, or seed by seed (README)
 
 tracking:
   uri: null           # null = sqlite:///<abs>/runs/mlflow.db ; or http://host:port

@@ -52,6 +52,7 @@ class LearnConfig:
     eval_episodes: int = 1
     diverge_above: float = 1.0e6
     precision: str = "fp32"   # fp32 | bf16 | auto: the network passes of the updates (dpnlab.precision)
+    stack: str = "auto"       # auto | off | vmap | grouped: a group's updates stacked or seed by seed
 
 
 @dataclass
@@ -179,6 +180,7 @@ def validate(cfg: DictConfig | dict) -> Config:
     _check(L.update_every in ("step", "episode", "iteration"), "learn.update_every",
            "must be step, episode or iteration", L.update_every)
     _check(L.precision in ("fp32", "bf16", "auto"), "learn.precision", "must be fp32, bf16 or auto", L.precision)
+    _check(L.stack in ("auto", "off", "vmap", "grouped"), "learn.stack", "must be auto, off, vmap or grouped", L.stack)
     A = c.algo
     _check(A.operator in ("lse", "boltzmann"), "algo.operator", "must be lse or boltzmann", A.operator)
     _check(A.loss in ("mse", "huber"), "algo.loss", "must be mse or huber", A.loss)

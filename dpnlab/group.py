@@ -7,7 +7,9 @@ own MLflow run and checkpoint — and advances them together, one iteration at a
 * the S envs step in lockstep (:class:`dpnlab.seed_envs.SeedEnvs`: in-process, or one worker
   process per env for the slow cloth tasks), each agent acting on its own observation;
 * every UpdatePNetwork runs for all seeds in one stacked pass (:class:`dpnlab.stacked.StackedAgents`)
-  when the agents allow it (DQN/DPN families under Algorithm 1's schedules), else seed by seed.
+  when the agents allow it (DQN/DPN families under Algorithm 1's schedules) and ``learn.stack``
+  asks for it (``auto``: on CUDA and for bf16; on a CPU in fp32 seed by seed, which measured
+  faster: :func:`dpnlab.precision.resolve_stack`), else seed by seed.
 
 Each seed sees exactly what it would see alone: the same episode seeds
 (:func:`dpnlab.loop.episode_seed` of its own seed), the same order of its RNG draws, the same
@@ -31,6 +33,7 @@ import numpy as np
 
 from dpnlab.agents import dpn, dqn
 from dpnlab.metrics import Diverged
+from dpnlab.precision import resolve_stack
 
 if TYPE_CHECKING:
     from dpnlab.loop import Run
@@ -63,9 +66,10 @@ class Group:
         self.alive = [True] * self.S
         self.precision = precision
         self.stacked = None
-        if all(stackable(r) for r in self.runs) and (self.S > 1 or precision != "fp32"):
+        stack = resolve_stack(self.cfg.learn.stack, self.runs[0].device, precision)
+        if all(stackable(r) for r in self.runs) and stack != "off" and (self.S > 1 or precision != "fp32"):
             from dpnlab.stacked import StackedAgents
-            self.stacked = StackedAgents([r.agent for r in self.runs], precision=precision)
+            self.stacked = StackedAgents([r.agent for r in self.runs], precision=precision, forward=stack)
         elif precision != "fp32":
             raise ValueError("precision: bf16 runs in the stacked Algorithm-1 update only")
         if processes is None:

@@ -78,3 +78,30 @@ def resolve_precision(name: str, device: torch.device) -> str:
         raise ConfigError(f"learn.precision: bf16 needs {needs}; {device.type} here has none "
                           f"(use learn.precision=fp32 or auto)")
     return "bf16"
+
+
+STACKS = ("auto", "off", "vmap", "grouped")
+
+
+def resolve_stack(name: str, device: torch.device, precision: str) -> str:
+    """``learn.stack``: how a group's UpdatePNetwork runs — ``off`` (seed after seed, each
+    agent's own update) or stacked (:mod:`dpnlab.stacked`, ``vmap`` or ``grouped``).
+
+    ``auto`` follows what was measured. On this 2-core CPU (DDPN, |D|=450, U=1, S=3, 1 thread,
+    alternating) the vmapped stacked update took 2.1× the time of three single updates: stacking
+    amortises per-op dispatch, but every seed has its own weights, so the weight-bound work (the
+    3136×512 fc layer, Adam over 1.7 M parameters) is not shared, and the grouped-conv backward
+    is slower than S plain ones. So ``auto`` is ``off`` on a CPU in fp32, ``grouped`` for bf16
+    (the stacked pass is where autocast lives; it was the faster stacked variant in bf16), and
+    ``vmap`` on CUDA, where a batch-32 step is launch-bound and one launch for S seeds is the point.
+    """
+    if name not in STACKS:
+        raise ConfigError(f"learn.stack: must be one of {', '.join(STACKS)}, got {name!r}")
+    if name == "off" and precision == "bf16":
+        raise ConfigError("learn.stack: off leaves no stacked pass for bf16 autocast to run in "
+                          "(use learn.stack=auto|grouped|vmap, or learn.precision=fp32)")
+    if name != "auto":
+        return name
+    if torch.device(device).type == "cuda":
+        return "vmap"
+    return "grouped" if precision == "bf16" else "off"

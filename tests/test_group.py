@@ -52,10 +52,10 @@ def _max_diff(a: torch.nn.Module, b: torch.nn.Module) -> float:
         return max(float((p - q).abs().max()) for p, q in zip(a.parameters(), b.parameters()))
 
 
-@pytest.mark.parametrize("algo", ["ddpn", "dpn", "dqn_episode"])
+@pytest.mark.parametrize("algo,stack", [("ddpn", "vmap"), ("dpn", "grouped"), ("dqn_episode", "vmap")])
 @pytest.mark.parametrize("init", ["none", "demo"])
-def test_group_equals_single_runs(algo, init, tmp_path):
-    cfg = compose([*BASE, f"algo={algo}", f"init={init}", "seeds=[0,1]"])
+def test_group_equals_single_runs(algo, stack, init, tmp_path):
+    cfg = compose([*BASE, f"algo={algo}", f"init={init}", "seeds=[0,1]", f"learn.stack={stack}"])
     runs = [Run(seed_config(cfg, s), tmp_path) for s in cfg.seeds]
     group = Group(runs)
     assert group.stacked is not None                 # the stacked update is what is under test
@@ -76,9 +76,11 @@ def test_group_equals_single_runs(algo, init, tmp_path):
     assert _max_diff(runs[0].agent.net, runs[1].agent.net) > 1e-3
 
 
-def test_group_of_per_step_dqn_equals_single_runs_exactly(tmp_path):
-    """DQN's per-step schedule is not stacked: the group steps each seed's agent in turn."""
-    cfg = compose([*BASE, "algo=dqn", "seeds=[3,4]"])
+@pytest.mark.parametrize("algo", ["dqn", "ddpn"])
+def test_unstacked_group_equals_single_runs_exactly(algo, tmp_path):
+    """DQN's per-step schedule is never stacked, nor is any update under learn.stack=auto on a
+    CPU in fp32 (measured faster seed by seed): the group runs each seed's own update in turn."""
+    cfg = compose([*BASE, f"algo={algo}", "seeds=[3,4]"])
     runs = [Run(seed_config(cfg, s), tmp_path) for s in cfg.seeds]
     group = Group(runs)
     assert group.stacked is None
@@ -94,9 +96,10 @@ def test_group_of_per_step_dqn_equals_single_runs_exactly(tmp_path):
 def test_a_diverged_seed_stops_alone(tmp_path):
     """Seed 1's D is poisoned after the first iteration: its next update diverges; seed 0 goes on,
     exactly as it runs alone (the masked stacked update leaves it untouched)."""
-    cfg = compose([*BASE, "algo=ddpn", "seeds=[0,1]", "iterations=3"])
+    cfg = compose([*BASE, "algo=ddpn", "seeds=[0,1]", "iterations=3", "learn.stack=vmap"])
     runs = [Run(seed_config(cfg, s), tmp_path) for s in cfg.seeds]
     group = Group(runs)
+    assert group.stacked is not None
     first = group.iteration()
     assert all(not isinstance(v, Diverged) for v in first.values())
     runs[1].memory.rewards[:] = math.inf

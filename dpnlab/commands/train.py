@@ -179,7 +179,8 @@ def _write_summary(cfg: Config, run, tracker, run_id: str, out_dir: Path, status
     return summary
 
 
-RESUMABLE = {"resume", "iterations", "device", "threads"}   # may change on resume; the rest is the checkpoint's
+# may change on resume; the rest is the checkpoint's
+RESUMABLE = {"resume", "iterations", "device", "threads", "learn.stack"}
 
 
 def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tuple[Config, dict]:
@@ -227,7 +228,7 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
         preset = [item for item in explicit if item.split("=", 1)[0] == "experiment"][-1]   # the last one wins
         free = RESUMABLE | {"demo", "report", "note", "seeds"} | ({"seed"} if group else set())   # not computed
         for key, value in now_flat.items():
-            if key.split(".")[0] in free or key in ("tracking.uri", "tracking.artifacts"):
+            if key.split(".")[0] in free or key in free or key in ("tracking.uri", "tracking.artifacts"):
                 continue
             if value != old_flat.get(key, value):
                 raise ConfigError(f"resume: {preset} contradicts the checkpoint ({key}={value}, the checkpoint's "
@@ -242,6 +243,8 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
     for key in ("iterations", "device", "threads"):
         if key in given:
             setattr(old, key, getattr(cfg, key))
+    if "learn.stack" in given:   # how the updates run, not what they compute (equal to float tolerance)
+        old.learn.stack = cfg.learn.stack
     old.resume = cfg.resume
     return old, state
 
