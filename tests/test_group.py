@@ -23,7 +23,7 @@ import torch
 from conftest import cli_env, dpnlab_command, run_cli
 from mlflow.tracking import MlflowClient
 
-from dpnlab.commands.train import seed_config
+from dpnlab.commands.group_job import seed_config
 from dpnlab.config import compose
 from dpnlab.group import Group
 from dpnlab.loop import Run
