@@ -1,16 +1,19 @@
-"""``learn.precision``: fp32, bf16 or auto → the precision the network passes run in.
+"""``learn.precision`` (fp32, bf16 or auto) and ``learn.stack``: how the updates' network passes run.
 
 What was measured (DESIGN.md "Performance notes", issue 8; a Sapphire-Rapids-class Xeon with
 AMX-BF16 and AVX512-BF16, 2 threads, idle, DPN net, one gradient step per 32 samples): batch
 32 fp32 29 ms vs bf16 autocast 26-29 ms (about even: the Nature CNN is overhead-bound there);
 batch 128 fp32 16.6 vs bf16 11.0 ms; batch 512 fp32 12.9 vs bf16 8.5 ms: bf16 ≈ 1.5× faster
 once the effective batch is large (several seeds stacked). ``bench/bench_stacked.py``
-re-measures it per S (runs/bench/stacked.json). Without native bf16 dot products (no
-AMX-BF16, no AVX512-BF16) oneDNN emulates bf16 through fp32 conversions, slower than fp32
-(not measured here: no such CPU at hand). On CUDA bf16 autocast runs on the tensor cores of
-the GPUs that support it (Ampere and later; not measured here either). So ``auto`` means:
-bf16 on CUDA with bf16 support and on CPUs with AMX-BF16 or AVX512-BF16, fp32 everywhere else
-(MPS included). Master weights, optimiser state and the teaching-signal arithmetic stay fp32
+re-measures it per S (runs/bench/stacked.json): at Table 1's shape (|D|=450, batch 32, 1
+thread, S = 1, 3, 5 seeds stacked, alternating rounds) bf16 ran at 0.45-0.59× fp32's samples/s
+on that same CPU — the gain measured on one net at batch 128+ does not survive stacking S nets
+of batch 32 each (each seed's weights are cast and its own small GEMMs run). Without native
+bf16 dot products oneDNN emulates bf16 (not measured: no such CPU at hand). On CUDA bf16
+autocast runs on the tensor cores of the GPUs that support it (Ampere and later; not measured
+here either). So ``auto`` means: bf16 on CUDA with bf16 support, fp32 everywhere else (a CPU
+with AMX-BF16 included, and MPS): ``bf16`` must be asked for on a CPU, and is refused without
+native bf16. Master weights, optimiser state and the teaching-signal arithmetic stay fp32
 in every case (:mod:`dpnlab.stacked`).
 """
 
@@ -72,8 +75,8 @@ def resolve_precision(name: str, device: torch.device) -> str:
     if name == "fp32":
         return "fp32"
     ok, needs = device_has_bf16(device)
-    if name == "auto":
-        return "bf16" if ok else "fp32"
+    if name == "auto":   # measured (bench/bench_stacked.py): bf16 is slower than fp32 on the AMX CPU here
+        return "bf16" if ok and device.type == "cuda" else "fp32"
     if not ok:
         raise ConfigError(f"learn.precision: bf16 needs {needs}; {device.type} here has none "
                           f"(use learn.precision=fp32 or auto)")

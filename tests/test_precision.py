@@ -28,15 +28,13 @@ def cuda(monkeypatch):
     return set_cuda
 
 
-@pytest.mark.parametrize("cpu_flags, expected", [
-    (("avx2", "avx512f", "amx_bf16", "amx_tile"), "bf16"),
-    (("avx2", "avx512f", "avx512_bf16"), "bf16"),
-    (("avx2", "avx512f"), "fp32"),
-    (("avx2", "fma"), "fp32"),
-])
-def test_auto_on_cpu_follows_the_bf16_flags(flags, cpu_flags, expected):
+@pytest.mark.parametrize("cpu_flags", [("avx2", "avx512f", "amx_bf16", "amx_tile"), ("avx2", "avx512f", "avx512_bf16"),
+                                       ("avx2", "avx512f"), ("avx2", "fma")])
+def test_auto_on_cpu_is_fp32_whatever_the_flags(flags, cpu_flags):
+    """Measured on the AMX-BF16 CPU here (runs/bench/stacked.json, Table-1 shape, 1 thread):
+    bf16 autocast ran at 0.45-0.59x fp32's samples/s, so auto never picks it on a CPU."""
     flags(*cpu_flags)
-    assert precision.resolve_precision("auto", CPU) == expected
+    assert precision.resolve_precision("auto", CPU) == "fp32"
 
 
 def test_fp32_is_fp32_everywhere(flags, cuda):
@@ -85,15 +83,32 @@ def test_unknown_name_is_a_config_error():
         precision.resolve_precision("fp16", CPU)
 
 
-def test_without_proc_cpuinfo_torch_capability_decides(monkeypatch):
+def test_without_proc_cpuinfo_torch_capability_decides_if_bf16_is_allowed(monkeypatch):
     monkeypatch.setattr(precision, "cpu_flags", lambda: set())
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
-    assert precision.resolve_precision("auto", CPU) == "fp32"
+    with pytest.raises(ConfigError, match="^learn.precision: bf16 needs"):
+        precision.resolve_precision("bf16", CPU)
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512_BF16")
-    assert precision.resolve_precision("auto", CPU) == "bf16"
+    assert precision.resolve_precision("bf16", CPU) == "bf16"
 
 
 def test_this_machine_reads_real_flags():
-    """No monkeypatching: whatever this CPU is, auto gives one of the two and agrees with the flags."""
-    got = precision.resolve_precision("auto", CPU)
-    assert got == ("bf16" if precision.cpu_has_bf16() else "fp32")
+    """No monkeypatching: bf16 is allowed exactly where the flags say so; auto stays fp32 on a CPU."""
+    assert precision.resolve_precision("auto", CPU) == "fp32"
+    if precision.cpu_has_bf16():
+        assert precision.resolve_precision("bf16", CPU) == "bf16"
+    else:
+        with pytest.raises(ConfigError):
+            precision.resolve_precision("bf16", CPU)
+
+
+@pytest.mark.parametrize("name, device, prec, expected", [
+    ("auto", "cpu", "fp32", "off"), ("auto", "cpu", "bf16", "grouped"), ("auto", "cuda", "fp32", "vmap"),
+    ("vmap", "cpu", "fp32", "vmap"), ("grouped", "cpu", "bf16", "grouped"), ("off", "cpu", "fp32", "off")])
+def test_stack_resolution(name, device, prec, expected):
+    assert precision.resolve_stack(name, torch.device(device), prec) == expected
+
+
+def test_stack_off_with_bf16_is_a_config_error():
+    with pytest.raises(ConfigError, match="^learn.stack: off leaves no stacked pass"):
+        precision.resolve_stack("off", CPU, "bf16")
