@@ -27,7 +27,7 @@ from dpnlab.config import Config, ConfigError
 from dpnlab.group import stackable
 from dpnlab.memory import Memory
 from dpnlab.metrics import Diverged, check_divergence, iteration_metrics
-from dpnlab.precision import resolve_precision
+from dpnlab.precision import resolve_precision, resolve_stack
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +121,9 @@ class Run:
         """``learn.precision`` for this run: bf16 needs the stacked update (dpnlab.group.stackable)."""
         wanted = self.cfg.learn.precision
         if stackable(self):
-            return resolve_precision(wanted, self.device)
+            precision = resolve_precision(wanted, self.device)
+            resolve_stack(self.cfg.learn.stack, self.device, precision)   # a contradiction fails here, before any run
+            return precision
         if wanted == "bf16":
             raise ConfigError(f"learn.precision: bf16 runs in Algorithm 1's stacked update; algo={self.cfg.algo.name} "
                               f"with learn.update_every={self.cfg.learn.update_every} has none (use fp32)")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import cli_env, dpnlab_command, run_cli
+from conftest import cli_env, dpnlab_command, run_cli, run_count
 from mlflow.tracking import MlflowClient
 
 from dpnlab.commands.group_job import seed_config
@@ -148,6 +148,16 @@ def test_bf16_is_refused_where_there_is_no_stacked_update(tmp_path):
     with pytest.raises(ConfigError, match=r"learn.precision: bf16 .*update_every=step"):
         Run(cfg, tmp_path)
     assert Run(compose([*BASE, "algo=dqn", "learn.precision=auto"]), tmp_path).precision == "fp32"
+
+
+def test_bf16_with_stack_off_is_one_line_exit_2_and_no_run(tmp_path):
+    proc = run_cli(["train", "experiment=smoke", "seeds=[0,1]", "learn.precision=bf16", "learn.stack=off"],
+                   cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == ["dpnlab: error: learn.stack: off leaves no stacked pass for bf16 "
+                                                "autocast to run in (use learn.stack=auto|grouped|vmap, or "
+                                                "learn.precision=fp32)"]
+    assert not (tmp_path / "runs" / "mlflow.db").exists() or run_count(tmp_path / "runs" / "mlflow.db") == 0
 
 
 def test_bad_seeds_are_one_line_exit_2(tmp_path):
