@@ -153,6 +153,12 @@ def _run_hydra(app, argv: list[str], job_name: str) -> int:
         # Hydra exits 1 for errors in the overrides/composition (unknown group option, bad
         # syntax, unknown key): those are input errors too, so they get code 2.
         return 2 if code == 1 and not JobState.started else code
+    except KeyboardInterrupt:   # Ctrl-C / SIGTERM during a sweep: its jobs' runs and its parent end KILLED
+        if SweepSummary.sweep_dir is not None:
+            from dpnlab.commands.guard import deferred_signals
+            with deferred_signals():
+                report_sweep(SweepSummary.sweep_dir, interrupted=True)
+        raise
     except ValueError as err:  # Hydra's own argument checks (e.g. --cfg with --multirun)
         if JobState.started:
             raise

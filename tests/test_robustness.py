@@ -331,3 +331,25 @@ def test_discarding_a_hydra_dir_keeps_anything_else(tmp_path, monkeypatch):
     (kept / ".hydra").mkdir(parents=True)
     (kept / "notes.txt").write_text("mine")
     assert not discard_hydra_dir(kept, "train") and (kept / "notes.txt").is_file()
+
+
+def test_sigterm_during_a_sweep_ends_its_parent_and_its_job_runs_killed(tmp_path):
+    """A stopped sweep leaves nothing RUNNING: the job it was in (KILLED by the job's guard) and
+    the sweep's parent run (KILLED by the CLI: Hydra's end-of-multirun callback never runs)."""
+    proc = subprocess.Popen([*dpnlab_command(), "sweep", "experiment=smoke", "seed=0,1", "iterations=8"],
+                            cwd=tmp_path, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not list((tmp_path / "runs" / "sweeps").glob("*/*/0-*/job.json")):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.poll() else "slow"
+        time.sleep(0.1)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
+    c = MlflowClient(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")
+    runs = c.search_runs([c.get_experiment_by_name("smoke").experiment_id])
+    parent = [r for r in runs if r.data.tags.get("dpnlab.kind") == "sweep"]
+    jobs = [r for r in runs if r.data.tags.get("dpnlab.kind") != "sweep"]
+    assert len(parent) == 1 and parent[0].info.status == "KILLED" and parent[0].data.tags["status"] == "killed"
+    assert jobs and all(r.info.status in ("KILLED", "FINISHED") for r in jobs), [r.info.status for r in jobs]
+    assert any(r.info.status == "KILLED" for r in jobs)

@@ -46,8 +46,9 @@ class SweepSummary(Callback):
         report_sweep(Path(config.hydra.sweep.dir))
 
 
-def report_sweep(sweep_dir: Path) -> list[dict]:
-    """Print the sweep table from the job dirs; mark killed jobs' runs; count the failures."""
+def report_sweep(sweep_dir: Path, interrupted: bool = False) -> list[dict]:
+    """Print the sweep table from the job dirs; mark killed jobs' runs; count the failures.
+    ``interrupted``: the sweep itself was stopped (its parent run ends KILLED)."""
     from dpnlab import console
     rows = []
     for job_dir in sorted((d for d in sweep_dir.glob("*") if (d / ".hydra").is_dir()),
@@ -67,7 +68,7 @@ def report_sweep(sweep_dir: Path) -> list[dict]:
         rows.append({"job": job_dir.name.split("-")[0], **row})
     console.print_sweep_summary(rows)
     SweepSummary.failed = sum(r.get("status") != "finished" for r in rows)
-    finish_parent(sweep_dir, rows)
+    finish_parent(sweep_dir, rows, interrupted)
     console.console.print(f"sweep dir: {sweep_dir}")
     return rows
 
@@ -111,9 +112,10 @@ def start_parent(config: DictConfig, sweep_dir: Path) -> str | None:
     return run_id
 
 
-def finish_parent(sweep_dir: Path, rows: list[dict]) -> None:
+def finish_parent(sweep_dir: Path, rows: list[dict], interrupted: bool = False) -> None:
     """End the sweep's parent run with its job table (artifacts ``sweep_table.json``/``.md``,
-    counts as metrics): FINISHED when every job finished, else FAILED."""
+    counts as metrics): FINISHED when every job finished, KILLED when the sweep was stopped,
+    else FAILED."""
     from dpnlab.tracking import Tracker
     parent = read_parent(sweep_dir)
     if parent is None:
@@ -135,8 +137,9 @@ def finish_parent(sweep_dir: Path, rows: list[dict]) -> None:
         t.log_metrics(counts, step=0)
         for name in ("sweep_table.json", "sweep_table.md"):
             t.log_artifact(sweep_dir / name)
-        t.set_tags({"status": "finished" if ok else "failed"})
-        t.finish("FINISHED" if ok else "FAILED")
+        status = "killed" if interrupted else "finished" if ok else "failed"
+        t.set_tags({"status": status})
+        t.finish(status.upper())
     except Exception as err:  # the table on screen matters more than the parent's end
         log.warning("could not end the sweep's parent run %s: %s", parent.get("run_id"), err)
 
