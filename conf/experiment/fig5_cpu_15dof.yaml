@@ -1,7 +1,7 @@
 # @package _global_
 # fig5_cpu at 15 DOF (the paper's second arm size): the "more so with more DOF" half of
 # Fig. 5's claim, set beside fig5_cpu's 5-DOF runs. Init none only, DPN/DDPN against DQN
-# under both schedules; 2 seeds, U=3, 2400 samples (~45 min on 2 cores, two jobs at a time).
+# under both schedules; 2 seeds, U=3, 2400 samples (24 min measured on 2 cores, two jobs at a time).
 #   dpnlab sweep experiment=fig5_cpu_15dof
 #   dpnlab report report.experiment=fig5_cpu,fig5_cpu_15dof report.filter="params.\`init.name\` = 'none'"
 defaults:
