@@ -42,9 +42,8 @@ from typing import Any
 
 import common  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads libgomp)
 import torch
-import torch.nn.functional as F
 from common import N_ACTIONS, OBS, describe, filled_memory, machine_info, peak_gflops, setup, write
-from torch import Tensor, nn
+from torch import nn
 
 from dpnlab.agents import agent_class, dqn
 from dpnlab.config import compose
@@ -77,24 +76,7 @@ def forward_flops(net: nn.Module) -> int:
 class ChannelsLastForward(StackedForward):
     """``forward="grouped"`` with activations and conv weights in channels_last (NHWC) memory."""
 
-    def _grouped(self, params: dict[str, Tensor], obs: Tensor) -> Tensor:
-        S, B, H, W, C = obs.shape
-        x = obs.permute(1, 0, 4, 2, 3).reshape(B, S * C, H, W).float().div_(255.0)
-        x = x.contiguous(memory_format=torch.channels_last)
-        for name, conv in zip(self.conv_names, self.convs):
-            w, b = params[name + ".weight"], params[name + ".bias"]
-            w = w.reshape(-1, *w.shape[2:]).contiguous(memory_format=torch.channels_last)
-            x = F.conv2d(x, w, b.reshape(-1), stride=conv.stride, padding=conv.padding, groups=S).relu_()
-        z = x.contiguous().reshape(B, S, -1).transpose(0, 1)   # NCHW order again: nn.Flatten's feature order
-
-        def mlp(name: str) -> Tensor:
-            h = torch.baddbmm(params[f"{name}.0.bias"][:, None], z, params[f"{name}.0.weight"].transpose(1, 2))
-            return torch.baddbmm(params[f"{name}.2.bias"][:, None], h.relu(),
-                                 params[f"{name}.2.weight"].transpose(1, 2))
-
-        if self.dueling:
-            return self._aggregate(mlp("value"), mlp("advantage"))
-        return self._aggregate(None, mlp("out"))
+    memory_format = torch.channels_last
 
 
 def compiled_forward(fwd: StackedForward):

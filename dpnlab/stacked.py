@@ -88,6 +88,8 @@ class StackedForward:
     aggregation, so under bf16 autocast only the convolutions and matmuls run in bf16.
     """
 
+    memory_format = torch.contiguous_format   # of the grouped pass (bench: channels_last, measured no gain)
+
     def __init__(self, template: ImageNet, mode: str = "vmap"):
         if mode not in FORWARDS:
             raise ValueError(f"forward: must be one of {FORWARDS}, got {mode!r}")
@@ -129,12 +131,13 @@ class StackedForward:
     # all seeds at once, written out
     def _grouped(self, params: Params, obs: Tensor) -> Tensor:
         S, B, H, W, C = obs.shape
-        x = obs.permute(1, 0, 4, 2, 3).reshape(B, S * C, H, W).float().div_(255.0)
+        fmt = self.memory_format
+        x = obs.permute(1, 0, 4, 2, 3).reshape(B, S * C, H, W).float().div_(255.0).contiguous(memory_format=fmt)
         for name, conv in zip(self.conv_names, self.convs):
             w, b = params[name + ".weight"], params[name + ".bias"]
-            x = F.conv2d(x, w.reshape(-1, *w.shape[2:]), b.reshape(-1), stride=conv.stride,
-                         padding=conv.padding, groups=S).relu_()
-        z = x.reshape(B, S, -1).transpose(0, 1)            # (S, B, features), per seed C-major as nn.Flatten
+            x = F.conv2d(x, w.reshape(-1, *w.shape[2:]).contiguous(memory_format=fmt), b.reshape(-1),
+                         stride=conv.stride, padding=conv.padding, groups=S).relu_()
+        z = x.contiguous().reshape(B, S, -1).transpose(0, 1)   # (S, B, features), per seed C-major as nn.Flatten
 
         def mlp(name: str) -> Tensor:
             h = torch.baddbmm(params[f"{name}.0.bias"][:, None], z, params[f"{name}.0.weight"].transpose(1, 2))

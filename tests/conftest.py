@@ -13,6 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -76,3 +78,14 @@ def wait_healthy(proc, base: str, seconds: float, poll: float = 0.5) -> None:
             assert proc.poll() is None, proc.stdout.read()
             assert time.monotonic() < deadline, f"the server at {base} did not come up"
             time.sleep(poll)
+
+
+@pytest.fixture
+def one_thread():
+    """torch on one thread for the test: the cores are shared with experiments, and one thread
+    makes the kernels' choices repeatable (float-tolerance comparisons of two code paths)."""
+    import torch
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

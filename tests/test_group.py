@@ -33,12 +33,7 @@ TOL = 3e-5          # max |θ_group − θ_single| (tests/test_stacked.py: under
 BASE = ["experiment=smoke", "device=cpu", "threads=1", "learn.epochs=3", "iterations=2"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")   # conftest: the cores are shared; repeatable kernels
 
 
 def _single(cfg, seed: int, root: Path) -> tuple[Run, list[dict]]:

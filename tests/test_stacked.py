@@ -32,13 +32,7 @@ TOL = 3e-5                  # max |θ_stacked − θ_single|: under a third of o
 REL_TOL = 1e-3              # ‖θ_stacked − θ_single‖ / ‖θ_single − θ_start‖
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """The cores are shared with experiments; also makes the kernels' choices repeatable."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")   # conftest: the cores are shared; repeatable kernels
 
 
 @functools.cache
