@@ -36,16 +36,13 @@ import json
 import os
 import statistics
 import subprocess
-import sys
-import tempfile
 import time
-from pathlib import Path
 from typing import Any
 
 import common  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads libgomp)
 import numpy as np
 import torch
-from common import N_ACTIONS, OBS, OUT_DIR, ROOT, describe, filled_memory, machine_info, setup, write
+from common import N_ACTIONS, OBS, OUT_DIR, ROOT, describe, dpnlab_train, filled_memory, machine_info, setup, write
 
 BATCH = 32
 
@@ -213,33 +210,16 @@ def seeds_committed() -> bool:
 
 def ours_efficiency(algo: str, seeds: list[int], preset: str, extra: list[str]) -> dict[str, Any]:
     """`dpnlab train experiment=<preset> algo=<algo> seeds=[...]` in a subprocess; read MLflow."""
-    from mlflow.tracking import MlflowClient
-    with tempfile.TemporaryDirectory(prefix="bench_sb3_") as tmp:
-        uri = f"sqlite:///{tmp}/mlflow.db"
-        cmd = [str(Path(sys.executable).with_name("dpnlab")), "train", f"experiment={preset}", f"algo={algo}",
-               f"seeds=[{','.join(map(str, seeds))}]", "threads=1", "hydra/launcher=basic", f"tracking.uri={uri}",
-               *extra]
-        print("  $", " ".join(cmd), flush=True)
-        t0 = time.perf_counter()
-        proc = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        if proc.returncode != 0:
-            raise RuntimeError(f"{algo}: exit {proc.returncode}\n{(proc.stdout + proc.stderr)[-3000:]}")
-        client = MlflowClient(tracking_uri=uri)
-        rows = []
-        for exp in client.search_experiments():
-            for run in client.search_runs([exp.experiment_id]):
-                if run.data.tags.get("dpnlab.kind") == "sweep":
-                    continue
-                hist = sorted(client.get_metric_history(run.info.run_id, "eval/avg_reward"), key=lambda m: m.step)
-                if not hist:
-                    continue
-                rows.append({"seed": int(run.data.params.get("seed", -1)), "status": run.info.status,
-                             "final_eval": hist[-1].value, "samples": hist[-1].step,
-                             "run_wall_s": ((run.info.end_time or 0) - run.info.start_time) / 1000,
-                             "curve": [(m.step, m.value) for m in hist]})
-    rows.sort(key=lambda r: r["seed"])
-    return {"algo": algo, "command": cmd[1:], "process_wall_s": wall, "seeds": rows,
+    res = dpnlab_train([f"experiment={preset}", f"algo={algo}", f"seeds=[{','.join(map(str, seeds))}]", "threads=1",
+                        "hydra/launcher=basic", *extra], ("eval/avg_reward",))
+    rows = []
+    for run in res["runs"]:
+        hist = run["metrics"]["eval/avg_reward"]
+        if hist:
+            rows.append({"seed": run["seed"], "status": run["status"], "final_eval": hist[-1][2],
+                         "samples": hist[-1][0], "run_wall_s": ((run["end_ms"] or 0) - run["start_ms"]) / 1000,
+                         "curve": [(step, value) for step, _, value in hist]})
+    return {"algo": algo, "command": res["command"], "process_wall_s": res["process_wall_s"], "seeds": rows,
             "final_eval": summary([r["final_eval"] for r in rows])}
 
 

@@ -15,6 +15,7 @@ import os
 import platform
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -129,3 +130,36 @@ def describe(machine: dict[str, Any]) -> str:
     return (f"{machine['cpu']} ({', '.join(machine['flags'])}), {machine['cores']} cores, torch {machine['torch']}, "
             f"{machine['threads']} threads, OMP_WAIT_POLICY={machine['omp_wait_policy']}, "
             f"load {ld[0]:.2f} {ld[1]:.2f} {ld[2]:.2f}")
+
+
+def dpnlab_train(overrides: list[str], metrics: tuple[str, ...]) -> dict[str, Any]:
+    """``dpnlab train <overrides>`` in a subprocess, in a temporary folder with its own MLflow store.
+
+    Returns the process wall time and, per training run (sweep parents left out), its seed,
+    status, start/end (ms), params and the histories of ``metrics`` as (step, timestamp ms,
+    value) lists. A non-zero exit raises with the command's last output."""
+    import tempfile
+
+    from mlflow.tracking import MlflowClient
+    with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
+        uri = f"sqlite:///{tmp}/mlflow.db"
+        cmd = [str(Path(sys.executable).with_name("dpnlab")), "train", *overrides, f"tracking.uri={uri}"]
+        print("  $", " ".join(cmd[1:]), flush=True)
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"exit {proc.returncode}: {' '.join(cmd[1:])}\n{(proc.stdout + proc.stderr)[-3000:]}")
+        client = MlflowClient(tracking_uri=uri)
+        runs = []
+        for exp in client.search_experiments():
+            for run in client.search_runs([exp.experiment_id]):
+                if run.data.tags.get("dpnlab.kind") == "sweep":
+                    continue
+                hist = {m: sorted((h.step, h.timestamp, h.value) for h in client.get_metric_history(run.info.run_id, m))
+                        for m in metrics}
+                runs.append({"seed": int(run.data.params.get("seed", -1)), "status": run.info.status,
+                             "start_ms": run.info.start_time, "end_ms": run.info.end_time,
+                             "params": dict(run.data.params), "metrics": hist})
+    runs.sort(key=lambda r: r["seed"])
+    return {"command": cmd[1:-1], "process_wall_s": wall, "runs": runs}

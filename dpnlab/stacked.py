@@ -299,7 +299,7 @@ class StackedAgents:
         for s, a in enumerate(self.agents):
             for name, p in a.net.named_parameters():
                 st = {key: self.optim.state[key][name][s].detach().clone() for key in self.optim.state}
-                st["step"] = torch.tensor(float(self.optim.steps[s]))
+                st["step"] = torch.tensor(float(self.optim.steps[s]), device=p.device)   # fused Adam: on p's device
                 a.optim.state[p] = st
 
     def stop(self, seed_index: int) -> None:

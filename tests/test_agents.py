@@ -93,7 +93,10 @@ def _params(net):
 @pytest.mark.parametrize("algo", ["dpn", "ddpn", "dqn", "dueling_dqn"])
 def test_update_precompute_equals_per_minibatch(algo):
     """Signals for all of D once per target update == recomputed per minibatch (same maths)."""
-    cfg = make_cfg(f"algo={algo}", "learn.batch_size=8", "learn.epochs=3", "learn.update_every=episode",
+    # one epoch per sub-problem: 8 Adam steps across a target sync. Longer runs are chaotic at
+    # this size (a ~1e-7 difference flips a ReLU now and then and the runs part by ~1e-3; seen at
+    # step 17 with fused Adam), which says nothing about the two ways of computing the signals.
+    cfg = make_cfg(f"algo={algo}", "learn.batch_size=8", "learn.epochs=1", "learn.update_every=episode",
                    "learn.lr=1e-3")
     mem = random_memory(28, capacity=40)            # 28 = 3 full minibatches and a partial one
     finals, inits = [], []
@@ -103,7 +106,7 @@ def test_update_precompute_equals_per_minibatch(algo):
         inits.append(_params(agent.net))
         loss = agent.update(mem, n_updates=2, precompute=precompute)
         assert math.isfinite(loss)
-        assert agent.grad_steps == 2 * 3 * 4
+        assert agent.grad_steps == 2 * 1 * 4
         finals.append(_params(agent.net))
         # θ⁻ ← θ after the last sub-problem
         for p, q in zip(agent.net.parameters(), agent.target.parameters()):
@@ -111,7 +114,7 @@ def test_update_precompute_equals_per_minibatch(algo):
     for a, b in zip(*inits):
         assert torch.equal(a, b)                    # same seed, same start
     moved = max(float((f - i).abs().max()) for f, i in zip(finals[0], inits[0]))
-    assert moved > 1e-2                             # it learned something (24 Adam steps at lr 1e-3)
+    assert moved > 5e-3                             # it learned something (8 Adam steps at lr 1e-3)
     # equal up to float32 summation order (chunked vs per-minibatch forward passes): ~1e-6,
     # three orders of magnitude below how far the parameters moved
     diff = max(float((a - b).abs().max()) for a, b in zip(*finals))

@@ -29,6 +29,16 @@ from dpnlab.nets import ImageNet
 SIGNAL_CHUNK = 512  # rows per no-grad forward pass when computing the signals for all of D
 
 
+def make_adam(params, lr: float, device: torch.device) -> torch.optim.Adam:
+    """Adam, fused on CPU and CUDA: one kernel over every tensor instead of ~10 elementwise ops each.
+
+    At batch 32 the Nature CNN's step is bound by passes over its 1.7 M (DDPN: 3.3 M)
+    parameters, and unfused Adam was a third of it (torch profiler, 2 threads): fused Adam
+    made a DDPN step 1.49× faster, DPN 1.16× (bench/bench_update.py); the maths is the same
+    (parameters equal to ≈ 5e-7 after an update)."""
+    return torch.optim.Adam(params, lr=lr, fused=device.type in ("cpu", "cuda"))
+
+
 class Agent:
     """DQN: ε-greedy acting on Q(s,·;θ), targets r + γ max Q(s',·;θ⁻)."""
 
@@ -44,7 +54,7 @@ class Agent:
         self.net = ImageNet(obs_shape, n_actions, head, self.eta).to(device)
         self.target = copy.deepcopy(self.net).requires_grad_(False)
         if self.learn.optimizer == "adam":
-            self.optim = torch.optim.Adam(self.net.parameters(), lr=self.learn.lr)
+            self.optim = make_adam(self.net.parameters(), self.learn.lr, device)
         else:  # rmsprop as in Nature DQN
             self.optim = torch.optim.RMSprop(self.net.parameters(), lr=self.learn.lr, alpha=0.95, eps=0.01)
         self.gen = torch.Generator().manual_seed(cfg.seed)       # minibatch shuffles
