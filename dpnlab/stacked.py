@@ -158,6 +158,11 @@ class StackedOptimizer:
     :class:`dpnlab.agents.dqn.Agent`). What torch's optimisers cannot do is skip a seed: their
     step count is one per tensor. Here each seed has its own count (Adam's bias correction)
     and ``active`` leaves stopped seeds' parameters and state bit-identical.
+
+    The usual case — Adam, the stepping seeds all at the same count — goes through torch's
+    fused Adam kernel over the stacked tensors (one pass instead of ~9 elementwise ones over
+    S × 1.7–3.3 M parameters: at batch 32 the optimiser is a large part of a step, see
+    :func:`dpnlab.agents.dqn.make_adam`); the formulas below are the fallback and the masked path.
     """
 
     def __init__(self, params: Params, n_seeds: int, kind: str, lr: float,
@@ -168,6 +173,7 @@ class StackedOptimizer:
         self.params, self.n_seeds, self.kind, self.lr = params, n_seeds, kind, float(lr)
         self.betas, self.eps, self.alpha, self.rms_eps = betas, eps, alpha, rms_eps
         self.steps = [0] * n_seeds
+        self.fused = kind == "adam"     # off for good after the first device that has no fused kernel
         names = ("exp_avg", "exp_avg_sq") if kind == "adam" else ("square_avg",)
         self.state: dict[str, Params] = {k: {n: torch.zeros_like(p, memory_format=torch.preserve_format)
                                              for n, p in params.items()} for k in names}
@@ -178,6 +184,9 @@ class StackedOptimizer:
         every = all(active)
         for s, on in enumerate(active):
             self.steps[s] += int(on)
+        counts = {k for k, on in zip(self.steps, active) if on}
+        if self.fused and len(counts) == 1 and self._fused_adam(grads, counts.pop(), active):
+            return
         first = next(iter(self.params.values()))
         scalars: tuple[Tensor, ...] = ()
         if self.kind == "adam":   # per-seed bias corrections, in double as torch computes them in Python
@@ -193,6 +202,29 @@ class StackedOptimizer:
                 self._adam(name, p, g, mask, scalars[0].view(shape), scalars[1].view(shape))
             else:
                 self._rmsprop(name, p, g, mask)
+
+    def _fused_adam(self, grads: Sequence[Tensor], count: int, active: Sequence[bool]) -> bool:
+        """torch's fused Adam over every stacked tensor, the active seeds all at step ``count``;
+        stopped seeds' slices are put back after it, so an active seed's numbers are the same
+        whichever others are stopped (bit-identical: the seed-isolation test). False if the
+        device has no fused kernel (then ``fused`` stays off and the formulas below run)."""
+        from torch.optim.adam import adam
+        params = list(self.params.values())
+        m, v = [self.state["exp_avg"][n] for n in self.params], [self.state["exp_avg_sq"][n] for n in self.params]
+        stopped = [s for s, on in enumerate(active) if not on]
+        kept = [(t, t[stopped].clone()) for t in (*params, *m, *v)] if stopped else []
+        b1, b2 = self.betas
+        try:
+            adam(params, [g.contiguous() for g in grads], m, v, [],
+                 [torch.tensor(float(count - 1), device=p.device) for p in params],   # the kernel adds the step
+                 fused=True, amsgrad=False, beta1=b1, beta2=b2, lr=self.lr, weight_decay=0.0, eps=self.eps,
+                 maximize=False)
+        except (RuntimeError, NotImplementedError):
+            self.fused = False
+            return False
+        for t, old in kept:
+            t[stopped] = old
+        return True
 
     def _adam(self, name: str, p: Tensor, g: Tensor, mask: Tensor | None, neg_step_size: Tensor,
               bc2_sqrt: Tensor) -> None:
