@@ -43,8 +43,12 @@ train: $(STAMP)
 	@echo "see the runs in the MLflow UI: make ui   (or: source $(BIN)/activate && cd runs && mlflow ui)"
 
 # The default (fast) test set; exit code 5 (no tests collected) is a failure, never a pass.
+# In TEST_JOBS worker processes (pytest-xdist; a test file stays on one worker, so its module
+# fixtures are built once): most tests wait on a dpnlab subprocess or run torch on one thread,
+# so two workers keep both cores of a laptop busy. TEST_JOBS=0 runs them in this process.
+TEST_JOBS ?= auto
 test: $(STAMP)
-	$(BIN)/python -m pytest -q $(PYTEST_ARGS); rc=$$?; \
+	$(BIN)/python -m pytest -q -n $(TEST_JOBS) --dist loadfile $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
 
 test-slow: $(STAMP)

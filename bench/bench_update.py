@@ -1,4 +1,4 @@
-"""UpdatePNetwork cost: signals once per target update vs once per minibatch, side by side.
+"""UpdatePNetwork cost, side by side: signals once per target update vs per minibatch; fused vs unfused Adam.
 
 θ⁻ is fixed within a sub-problem of Algorithm 1, so the teaching signals for all of D can be
 computed once per target update instead of per minibatch (two target forward passes per
@@ -7,12 +7,17 @@ ratio is printed. Also: ms per gradient step (Nature CNN, batch 32) and seconds 
 iteration at Table 1's values (M=5, T=30, E=450, N=2, U=80), the latter measured on one
 episode's update at a full memory and multiplied out.
 
-Run: ``python bench/bench_update.py [--threads 2] [--epochs 5]``
+Adam: the agents' ``make_adam`` (fused kernel) against torch's default multi-tensor Adam, same
+net and data, ``--rounds`` rounds alternating which goes first; ms per gradient step (the
+median round) and the ratio. At batch 32 a step is bound by passes over the parameters.
+
+Run: ``python bench/bench_update.py [--threads 2] [--epochs 5] [--rounds 4]``
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import common  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads libgomp)
@@ -37,10 +42,30 @@ def timed_update(algo: str, memory: Memory, epochs: int, precompute: bool) -> tu
     return time.perf_counter() - t0, agent.grad_steps
 
 
+def adam_rounds(algo: str, memory: Memory, epochs: int, rounds: int) -> dict[str, float]:
+    """ms per gradient step of one UpdatePNetwork (N=1), fused Adam (ours) vs torch's default."""
+    cfg = make_cfg(algo, epochs=epochs, target_updates=1)
+    agents = {}
+    for kind in ("fused", "default"):
+        agents[kind] = agent_class(cfg.algo.family)(cfg, (84, 84, 1), 25, torch.device("cpu"), 2400)
+        if kind == "default":
+            agents[kind].optim = torch.optim.Adam(agents[kind].net.parameters(), lr=cfg.learn.lr)
+        agents[kind].update(memory, 1)   # warm-up
+    ms: dict[str, list[float]] = {k: [] for k in agents}
+    for r in range(rounds):
+        for kind in (("fused", "default") if r % 2 == 0 else ("default", "fused")):
+            a = agents[kind]
+            g0, t0 = a.grad_steps, time.perf_counter()
+            a.update(memory, 1)
+            ms[kind].append(1000 * (time.perf_counter() - t0) / (a.grad_steps - g0))
+    return {k: statistics.median(v) for k, v in ms.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=5, help="U for the timed updates (Table 1 uses 80)")
+    ap.add_argument("--rounds", type=int, default=4, help="alternating rounds of the Adam comparison")
     args = ap.parse_args()
     setup(args.threads)
     memory = filled_memory(450, seed=0)
@@ -60,6 +85,10 @@ def main() -> None:
     per_epoch = t_pre / (2 * args.epochs)
     print(f"ddpn iteration at Table 1 (M=5, N=2, U=80, |D|=450): ≈ {5 * 2 * 80 * per_epoch:.0f} s "
           f"(upper bound: full D every episode; env time is negligible for the reacher)")
+    print(f"{'algo':6} {'fused Adam (ms/step)':>21} {'default Adam':>13} {'fused speed-up':>15}")
+    for algo in ("dpn", "ddpn"):
+        ms = adam_rounds(algo, memory, max(1, args.epochs // 2), args.rounds)
+        print(f"{algo:6} {ms['fused']:21.1f} {ms['default']:13.1f} {ms['default'] / ms['fused']:14.2f}x", flush=True)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 # @package _global_
 # Paper Fig. 5: learning curves on the n-DOF reacher, four algorithms, with and without
-# prior-policy initialisation, five repetitions (160 runs of ~1 h on 2 cores: see fig5_cpu).
+# prior-policy initialisation, five repetitions (160 runs of ≈ 1 h 50 min on 2 cores, bench/bench_table1.py: see fig5_cpu).
 # Our DQNs run under both schedules: per env step (dqn, dueling_dqn: the classic one) and
 # Algorithm 1's per-episode UpdatePNetwork (*_episode): the figure separates the smooth
 # update from the schedule.   dpnlab sweep experiment=fig5
