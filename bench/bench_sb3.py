@@ -210,8 +210,9 @@ def seeds_committed() -> bool:
 
 def ours_efficiency(algo: str, seeds: list[int], preset: str, extra: list[str]) -> dict[str, Any]:
     """`dpnlab train experiment=<preset> algo=<algo> seeds=[...]` in a subprocess; read MLflow."""
+    # (no hydra/launcher override: `train` runs no launcher, and the presets set joblib's n_jobs)
     res = dpnlab_train([f"experiment={preset}", f"algo={algo}", f"seeds=[{','.join(map(str, seeds))}]", "threads=1",
-                        "hydra/launcher=basic", *extra], ("eval/avg_reward",))
+                        *extra], ("eval/avg_reward",))
     rows = []
     for run in res["runs"]:
         hist = run["metrics"]["eval/avg_reward"]

@@ -87,7 +87,7 @@ def main() -> None:
           f"(upper bound: full D every episode; env time is negligible for the reacher)")
     print(f"{'algo':6} {'fused Adam (ms/step)':>21} {'default Adam':>13} {'fused speed-up':>15}")
     for algo in ("dpn", "ddpn"):
-        ms = adam_rounds(algo, memory, max(1, args.epochs // 2), args.rounds)
+        ms = adam_rounds(algo, memory, args.epochs, args.rounds)
         print(f"{algo:6} {ms['fused']:21.1f} {ms['default']:13.1f} {ms['default'] / ms['fused']:14.2f}x", flush=True)
 
 
