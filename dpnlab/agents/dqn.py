@@ -142,16 +142,17 @@ class Agent:
         once per target update (``precompute``): the same maths as recomputing them per
         minibatch, at a fraction of the forward passes (see bench/bench_update.py).
         """
-        data = memory.all()
+        data = memory.all().to(self.device)    # D on the device for the whole update: one copy, not one per step
         losses: list[torch.Tensor] = []
         for _ in range(n_updates):
             y_all = self.teaching_signal(data) if precompute else None
             for _epoch in range(self.learn.epochs):
-                perm = torch.randperm(len(data), generator=self.gen)
+                # the shuffle from the run's CPU generator (same draws on every device), moved once per epoch
+                perm = torch.randperm(len(data), generator=self.gen).to(self.device)
                 epoch_losses = []
                 for idx in perm.split(self.learn.batch_size):
                     mb = data.index(idx)
-                    y = y_all[idx.to(y_all.device)] if precompute else self.teaching_signal(mb)
+                    y = y_all[idx] if precompute else self.teaching_signal(mb)
                     epoch_losses.append(self.descend(mb, y))
                 losses.extend(epoch_losses)
                 threshold = self.learn.loss_threshold
