@@ -173,7 +173,8 @@ class StackedOptimizer:
         self.params, self.n_seeds, self.kind, self.lr = params, n_seeds, kind, float(lr)
         self.betas, self.eps, self.alpha, self.rms_eps = betas, eps, alpha, rms_eps
         self.steps = [0] * n_seeds
-        self.fused = kind == "adam"     # off for good after the first device that has no fused kernel
+        # the same rule as the single-seed agents' make_adam: torch has fused Adam kernels for these
+        self.fused = kind == "adam" and next(iter(params.values())).device.type in ("cpu", "cuda")
         names = ("exp_avg", "exp_avg_sq") if kind == "adam" else ("square_avg",)
         self.state: dict[str, Params] = {k: {n: torch.zeros_like(p, memory_format=torch.preserve_format)
                                              for n, p in params.items()} for k in names}
@@ -185,7 +186,8 @@ class StackedOptimizer:
         for s, on in enumerate(active):
             self.steps[s] += int(on)
         counts = {k for k, on in zip(self.steps, active) if on}
-        if self.fused and len(counts) == 1 and self._fused_adam(grads, counts.pop(), active):
+        if self.fused and len(counts) == 1:
+            self._fused_adam(grads, counts.pop(), active)
             return
         first = next(iter(self.params.values()))
         scalars: tuple[Tensor, ...] = ()
@@ -203,28 +205,22 @@ class StackedOptimizer:
             else:
                 self._rmsprop(name, p, g, mask)
 
-    def _fused_adam(self, grads: Sequence[Tensor], count: int, active: Sequence[bool]) -> bool:
+    def _fused_adam(self, grads: Sequence[Tensor], count: int, active: Sequence[bool]) -> None:
         """torch's fused Adam over every stacked tensor, the active seeds all at step ``count``;
         stopped seeds' slices are put back after it, so an active seed's numbers are the same
-        whichever others are stopped (bit-identical: the seed-isolation test). False if the
-        device has no fused kernel (then ``fused`` stays off and the formulas below run)."""
+        whichever others are stopped (bit-identical: the seed-isolation test)."""
         from torch.optim.adam import adam
         params = list(self.params.values())
         m, v = [self.state["exp_avg"][n] for n in self.params], [self.state["exp_avg_sq"][n] for n in self.params]
         stopped = [s for s, on in enumerate(active) if not on]
         kept = [(t, t[stopped].clone()) for t in (*params, *m, *v)] if stopped else []
         b1, b2 = self.betas
-        try:
-            adam(params, [g.contiguous() for g in grads], m, v, [],
-                 [torch.tensor(float(count - 1), device=p.device) for p in params],   # the kernel adds the step
-                 fused=True, amsgrad=False, beta1=b1, beta2=b2, lr=self.lr, weight_decay=0.0, eps=self.eps,
-                 maximize=False)
-        except (RuntimeError, NotImplementedError):
-            self.fused = False
-            return False
+        adam(params, [g.contiguous() for g in grads], m, v, [],
+             [torch.tensor(float(count - 1), device=p.device) for p in params],   # the kernel adds the step
+             fused=True, amsgrad=False, beta1=b1, beta2=b2, lr=self.lr, weight_decay=0.0, eps=self.eps,
+             maximize=False)
         for t, old in kept:
             t[stopped] = old
-        return True
 
     def _adam(self, name: str, p: Tensor, g: Tensor, mask: Tensor | None, neg_step_size: Tensor,
               bc2_sqrt: Tensor) -> None:
