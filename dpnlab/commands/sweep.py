@@ -124,7 +124,8 @@ def finish_parent(sweep_dir: Path, rows: list[dict], interrupted: bool = False) 
     for status in ("finished", "failed", "diverged", "invalid", "killed", "unreadable"):
         counts[f"jobs_{status}"] = float(sum(r.get("status") == status for r in rows))
     ok = all(r.get("status") == "finished" for r in rows) and len(rows) > 0
-    made_runs = any((d / JOB).is_file() for d in sweep_dir.glob("*"))
+    # a single run writes <job>/job.json, a seed group <job>/seed<s>/job.json
+    made_runs = any((d / JOB).is_file() or any(d.glob(f"seed*/{JOB}")) for d in sweep_dir.glob("*"))
     try:
         t = Tracker(parent["tracking_uri"], parent.get("experiment", "unused"))
         t.run_id = parent["run_id"]
