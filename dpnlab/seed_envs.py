@@ -27,6 +27,7 @@ could be pickled, its traceback in the message; the pool is then closed.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import pickle
@@ -34,7 +35,7 @@ import signal
 import sys
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -75,6 +76,25 @@ def _env_name(env: Any) -> str:
     if spec is not None and getattr(spec, "id", None):
         return str(spec.id)
     return type(getattr(env, "unwrapped", env)).__name__
+
+
+@contextlib.contextmanager
+def _spawn_start_method(ctx) -> Iterator[None]:
+    """The process-wide start method reads ``spawn`` while our workers start.
+
+    A spawned child is told the parent's *global* start method and sets it first thing
+    (``multiprocessing.spawn.prepare``). Inside a joblib/loky worker that is ``loky``, a context
+    the bare child does not know: it died with ``ValueError: cannot find context for 'loky'``
+    before our code ran (a cloth seed group in any joblib sweep). Starting our workers through
+    ``ctx`` is not enough, so the default context points at ``spawn`` for the duration of
+    ``Process.start`` and is put back after (the launcher's own pool keeps its method)."""
+    default = mp.context._default_context   # no public setter that can be undone for 'loky'
+    saved = default._actual_context
+    default._actual_context = ctx
+    try:
+        yield
+    finally:
+        default._actual_context = saved
 
 
 def _worker(index: int, conn, payload: bytes, env_vars: dict[str, str]) -> None:
@@ -177,14 +197,15 @@ class SeedEnvs:
             # a spawned child copies the environment at start: limit its thread pools before
             # it imports numpy (os.environ.update in the worker comes too late for that)
             os.environ.update({k: env_vars[k] for k in ONE_THREAD})
-            for i, payload in enumerate(payloads):
-                parent, child = ctx.Pipe(duplex=True)
-                proc = ctx.Process(target=_worker, args=(i, child, payload, env_vars),
-                                   name=f"dpnlab-seed-env-{i}", daemon=True)
-                proc.start()
-                child.close()  # the worker's end lives in the worker only: EOF when it dies
-                self._procs.append(proc)
-                self._conns.append(parent)
+            with _spawn_start_method(ctx):
+                for i, payload in enumerate(payloads):
+                    parent, child = ctx.Pipe(duplex=True)
+                    proc = ctx.Process(target=_worker, args=(i, child, payload, env_vars),
+                                       name=f"dpnlab-seed-env-{i}", daemon=True)
+                    proc.start()
+                    child.close()  # the worker's end lives in the worker only: EOF when it dies
+                    self._procs.append(proc)
+                    self._conns.append(parent)
         except BaseException:
             self.close()
             raise
