@@ -20,6 +20,10 @@ The MDP
   :func:`action_index`).
 * Reward after the move: ``-(|x - TARGET_X| + |y - TARGET_Y|)`` of the end effector.
 * Never terminates; episodes end by truncation (``gymnasium.make(..., max_episode_steps=T)``).
+* Outcome (the info of ``reset`` and of every ``step``): ``info["distance"]`` is the L1
+  tip-to-target distance ``|x - TARGET_X| + |y - TARGET_Y|`` (minus the reward), read at an
+  episode's last step as its final distance; ``info["is_success"]`` (SB3's convention) is
+  ``distance <= success_distance`` (default :data:`SUCCESS_DISTANCE` = 0.1, why: there).
 * Observation: ``(obs_size, obs_size, 1)`` uint8 grey image. The world->pixel mapping is fixed:
   the image centre is the base and the whole reachable disc (radius 1) fits with a margin.
   The arm is drawn at 255, the target as a small cross at 128, everything else is 0.
@@ -46,6 +50,16 @@ N_DELTAS: int = len(DELTAS)
 TARGET_X: float = 0.6830
 TARGET_Y: float = 0.0
 TARGET: tuple[float, float] = (TARGET_X, TARGET_Y)
+
+#: Default tolerance of ``info["is_success"]``: the tip within this L1 distance of the target.
+#: 0.1 is a tenth of the arm's reach, 4 observation pixels (at 84 px, radius 1 is 39.5 px)
+#: and twice the half-arm of the drawn target cross (2 px, 0.05): "on the target" as the
+#: image shows it. It is well below the stretched starts (1.683 from +y,
+#: 0.317 from +x), so neither start nor doing nothing counts. Measured from +y over T = 30
+#: (final distance): the one-step greedy policy ends at 0.091 (n_dof 5-15) and succeeds; the
+#: scripted expert, still folding, ends at 0.26-0.32 and a learned greedy DDPN episode
+#: (README's rollout strip, 5 DOF) at about 0.27, both short of it; random play ~1.3-1.7.
+SUCCESS_DISTANCE: float = 0.1
 
 #: Height error beyond which the scripted expert turns the base back (world units).
 EXPERT_Y_TOL: float = 0.05
@@ -216,6 +230,12 @@ class ReacherEnv(gym.Env):
         action (otherwise a uniformly random one).
     zero_pose: direction the arm points with all angles 0: ``"+y"`` (default), ``"+x"``,
         ``"-x"`` or ``"-y"`` (see the module docstring for why it matters).
+    success_distance: tolerance (> 0, world units, L1 like the reward) of
+        ``info["is_success"]``: the tip within it of the target; default 0.1
+        (:data:`SUCCESS_DISTANCE` says why).
+
+    Info of ``reset`` and ``step``: ``ee`` (tip position), ``distance`` (L1 tip-to-target
+    distance, = -reward), ``is_success`` (``distance <= success_distance``).
     """
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 30}
@@ -229,6 +249,7 @@ class ReacherEnv(gym.Env):
         line_width: float = 2.0,
         demo_expert_prob: float = 0.5,
         zero_pose: str = "+y",
+        success_distance: float = SUCCESS_DISTANCE,
     ):
         super().__init__()
         self.n_dof = _check_int("n_dof", n_dof, 1)
@@ -249,6 +270,14 @@ class ReacherEnv(gym.Env):
         if zero_pose not in ZERO_POSES:
             raise ValueError(f"zero_pose: must be one of {', '.join(ZERO_POSES)}, got {zero_pose!r}")
         self.zero_pose, self.base_angle = zero_pose, ZERO_POSES[zero_pose]
+        if (
+            isinstance(success_distance, bool)
+            or not isinstance(success_distance, Real)
+            or not math.isfinite(success_distance)
+            or not success_distance > 0
+        ):
+            raise ValueError(f"success_distance: must be a finite number > 0, got {success_distance!r}")
+        self.success_distance = float(success_distance)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode: must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
@@ -286,7 +315,8 @@ class ReacherEnv(gym.Env):
 
     def _info(self) -> dict:
         x, y = self.ee
-        return {"ee": (x, y), "distance": abs(x - TARGET_X) + abs(y - TARGET_Y)}
+        distance = abs(x - TARGET_X) + abs(y - TARGET_Y)
+        return {"ee": (x, y), "distance": distance, "is_success": bool(distance <= self.success_distance)}
 
     def _obs(self) -> np.ndarray:
         img = self._bg.copy()

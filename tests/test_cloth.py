@@ -291,6 +291,8 @@ def test_unstable_simulation_truncates_cleanly(kwargs, corrupt, caplog, tmp_path
             if trunc:
                 break
     assert truncs[-1] is True and info["unstable"] is True and info["unstable_reason"]
+    # the outcome of the last stable observation (the one returned) is kept
+    assert type(info["is_success"]) is bool and 0.0 <= info["flipped"] <= 1.0
     assert any("unstable" in rec.getMessage() for rec in caplog.records)
     # stepping on after the truncation does not crash either
     assert env.step(0)[3] is True
@@ -312,6 +314,7 @@ def test_unstable_simulation_truncates_cleanly(kwargs, corrupt, caplog, tmp_path
         (HandkerchiefEnv, {"friction": -1.0}, "friction"),
         (HandkerchiefEnv, {"obs_size": 8}, "obs_size"),
         (HandkerchiefEnv, {"render_mode": "human"}, "render_mode"),
+        (HandkerchiefEnv, {"success_flipped": 0.0}, "success_flipped"),
         (TShirtEnv, {"marker_faces": "inside"}, "marker_faces"),
         (TShirtEnv, {"marker_min_pixels": 0}, "marker_min_pixels"),
         (TShirtEnv, {"mass": 0.0}, "mass"),

@@ -232,6 +232,7 @@ def test_registered_and_truncated_by_time_limit():
         ({"line_width": 0}, "line_width:"),
         ({"render_mode": "depth_array"}, "render_mode:"),
         ({"demo_expert_prob": 1.5}, "demo_expert_prob:"),
+        ({"success_distance": 0}, "success_distance: must be a finite number > 0, got 0"),
     ],
 )
 def test_bad_kwargs(kwargs, prefix):

@@ -13,6 +13,7 @@ task:
   stiffness: 20000.0     # Young's modulus of the bending elasticity, Pa
   friction: 0.8          # cloth-cloth and cloth-table friction
   render_size: 336       # rgb_array frames for people
+  success_flipped: 0.8   # info.is_success: flipped (red share of the start's cloth area) >= this, in (0, 1]; the paper's ~80 %
 eta: 1.0            # η
 iterations: 16      # I: 16 x 5 x 30 = 2400 samples, the paper's budget
 learn:

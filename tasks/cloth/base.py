@@ -14,6 +14,12 @@ straight down from ``(0, 0, camera_height)``, so a world point ``(x, y, z)`` pro
 
 Subclasses supply the scene (:meth:`_build_scene`), the pick and drop points, the reward
 (:meth:`_reward_terms`) and the scripted demonstrator (:meth:`demo_action`).
+
+Outcome. The info of ``reset`` and of every ``step`` carries the task's outcome keys
+(:attr:`ClothEnv.outcome_keys`, computed by :meth:`_reward_terms` from the same label image
+as the reward), ``is_success`` (bool, SB3's convention) among them; read at an episode's last
+step they are its outcome. After an unstable truncation (``info["unstable"]``) they repeat
+the values of the last stable observation, the one that step returns.
 """
 
 from __future__ import annotations
@@ -94,6 +100,9 @@ class ClothEnv(gym.Env):
     n_drop: int = 0
     #: palette names of the label images (see :mod:`tasks.cloth.markers`)
     label_names: tuple[str, ...] = ()
+    #: info keys of the outcome, returned by :meth:`_reward_terms`; kept in the info of an
+    #: unstable truncation (the last stable observation's values); extended by subclasses
+    outcome_keys: ClassVar[tuple[str, ...]] = ("is_success",)
 
     def __init__(
         self,
@@ -167,6 +176,7 @@ class ClothEnv(gym.Env):
         self._obs: np.ndarray | None = None
         self._labels: np.ndarray | None = None
         self._unstable = False
+        self._last_outcome: dict = {}
 
     # ----------------------------------------------------------------- subclass hooks
     def _build_scene(self, physics: dict) -> SceneSpec:
@@ -181,7 +191,12 @@ class ClothEnv(gym.Env):
         raise NotImplementedError
 
     def _reward_terms(self, labels: np.ndarray) -> tuple[float, dict]:
+        """Reward of a label image and its info terms, the :attr:`outcome_keys` among them."""
         raise NotImplementedError
+
+    def _start_episode(self, labels: np.ndarray) -> None:
+        """Called at reset with the start's label image, before its reward (a task keeps
+        what its outcome compares against, e.g. the cloth's area at the start)."""
 
     def demo_action(self, rng: np.random.Generator) -> int:
         raise NotImplementedError
@@ -247,8 +262,13 @@ class ClothEnv(gym.Env):
         mujoco.mj_forward(m, d)
         self._unstable = False
         obs = self._observe()
+        self._start_episode(self._labels)
         _, terms = self._reward_terms(self._labels)
+        self._keep_outcome(terms)
         return obs, self._info(terms)
+
+    def _keep_outcome(self, terms: dict) -> None:
+        self._last_outcome = {k: terms[k] for k in self.outcome_keys}
 
     def _perturb(self, d: mujoco.MjData) -> None:
         """Random planar pose: shift up to 3 cm x ``perturbation`` per axis, rotate up to
@@ -272,7 +292,7 @@ class ClothEnv(gym.Env):
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
         if self._unstable:  # stepping on after an unstable truncation: nothing to simulate
-            return self._obs, 0.0, False, True, self._info({}, unstable=True)
+            return self._obs, 0.0, False, True, self._info(dict(self._last_outcome), unstable=True)
         pick, drop = self.split_action(int(action))
         pick_xy = self.unproject(self.pick_points()[pick])
         drop_xy = self.unproject(self.drop_points()[drop], z=0.0)
@@ -285,9 +305,11 @@ class ClothEnv(gym.Env):
             self._unstable = True
             logger.warning("%s: simulation unstable (%s); truncating the episode",
                            type(self).__name__, reason)
-            return self._obs, 0.0, False, True, self._info({}, unstable=True, unstable_reason=reason)
+            return self._obs, 0.0, False, True, self._info(dict(self._last_outcome), unstable=True,
+                                                           unstable_reason=reason)
         obs = self._observe()
         reward, terms = self._reward_terms(self._labels)
+        self._keep_outcome(terms)
         info = self._info(terms, grasped_vertex=res.grasped_vertex, sim_steps=res.steps)
         return obs, float(reward), False, False, info
 

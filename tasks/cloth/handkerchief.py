@@ -15,6 +15,19 @@ Actions (``Discrete(36)``): ``a = p * 6 + d``.
 
 The gripper grasps the top-layer vertex nearest the pick point, lifts it, carries it over
 the drop point, lowers and releases it (:mod:`tasks.cloth.primitive`).
+
+Outcome (the info of ``reset`` and of every ``step``; the paper's "turned about 80 % of the
+handkerchief over in about 15 steps"):
+
+* ``info["flipped"]``: the share of the cloth's area that shows red, = red pixels of the
+  current label image / cloth pixels (green + red) of the label image at the episode's start
+  (counted at reset and kept: :attr:`HandkerchiefEnv.cloth_pixels0`). 0 at the flat start,
+  about 1 once the whole cloth is turned over and spread. Unlike the reward it does not
+  depend on how much of the image the cloth fills, and a fold that doubles the cloth
+  up shows at most half of it red (the covered half is gone from view). It is not clipped:
+  a red face lifted nearer the camera or stretched can read slightly above 1. The labels are
+  the reward's (``reward_source``: segmented image or rasterised state), at ``obs_size``.
+* ``info["is_success"]``: ``flipped >= success_flipped`` (default 0.8, the paper's 80 %).
 """
 
 from __future__ import annotations
@@ -25,14 +38,31 @@ from .base import ClothEnv, check_float, check_int
 from .markers import fraction
 from .scene import SceneSpec, handkerchief_scene
 
+#: Default ``success_flipped``: the paper's "about 80 % of the handkerchief over" (§6.1.2).
+SUCCESS_FLIPPED = 0.8
+
+
+def flipped_share(labels: np.ndarray, red: int, cloth_pixels0: int) -> float:
+    """Red pixels of ``labels`` over ``cloth_pixels0`` (the cloth's pixels at the start);
+    0.0 when the start showed no cloth (``cloth_pixels0 <= 0``)."""
+    if cloth_pixels0 <= 0:
+        return 0.0
+    return float(np.count_nonzero(labels == red)) / float(cloth_pixels0)
+
 
 class HandkerchiefEnv(ClothEnv):
     """``dpnlab/Handkerchief-v0``. Constructor keywords (all optional) are the task's
-    parameters; see :class:`tasks.cloth.base.ClothEnv` for the shared ones."""
+    parameters; see :class:`tasks.cloth.base.ClothEnv` for the shared ones.
+    ``success_flipped`` in (0, 1] (0.8): the ``flipped`` share at which ``is_success``
+    holds (module docstring: Outcome).
+
+    Info of ``reset`` and ``step``: ``red_fraction`` (the reward: red pixels / all pixels),
+    ``green_fraction``, ``flipped`` and ``is_success`` (the outcome), ``unstable``."""
 
     n_pick = 6
     n_drop = 6
     label_names = ("table", "green", "red")
+    outcome_keys = ("is_success", "flipped")
 
     def __init__(
         self,
@@ -44,6 +74,7 @@ class HandkerchiefEnv(ClothEnv):
         pick_inset: float = 0.1,
         drop_extent: float = 0.25,
         demo_noise: float = 0.3,
+        success_flipped: float = SUCCESS_FLIPPED,
         **kwargs,
     ):
         self.cloth_size = check_float(cloth_size, "cloth_size", 0.02, 2.0)
@@ -53,6 +84,10 @@ class HandkerchiefEnv(ClothEnv):
         self.pick_inset = check_float(pick_inset, "pick_inset", 0.0, 0.49)
         self.drop_extent = check_float(drop_extent, "drop_extent", 0.0, 0.5)
         self.demo_noise = check_float(demo_noise, "demo_noise", 0.0, 1.0)
+        self.success_flipped = check_float(success_flipped, "success_flipped", 0.0, 1.0,
+                                           lo_open=True)
+        #: cloth pixels (green + red) of the label image at the episode's start (set at reset)
+        self.cloth_pixels0 = 0
         super().__init__(**kwargs)
 
     def _build_scene(self, physics: dict) -> SceneSpec:
@@ -91,10 +126,17 @@ class HandkerchiefEnv(ClothEnv):
         return f"{self._ROW[d // 3]} {self._COL[d % 3]} of the table"
 
     # ------------------------------------------------------------------ reward
+    def _start_episode(self, labels: np.ndarray) -> None:
+        cloth = np.isin(labels, (self.label_names.index("green"), self.label_names.index("red")))
+        self.cloth_pixels0 = int(np.count_nonzero(cloth))
+
     def _reward_terms(self, labels: np.ndarray) -> tuple[float, dict]:
-        red = fraction(labels, self.label_names.index("red"))
+        red_i = self.label_names.index("red")
+        red = fraction(labels, red_i)
         green = fraction(labels, self.label_names.index("green"))
-        return red, {"red_fraction": red, "green_fraction": green}
+        flipped = flipped_share(labels, red_i, self.cloth_pixels0)
+        return red, {"red_fraction": red, "green_fraction": green, "flipped": flipped,
+                     "is_success": bool(flipped >= self.success_flipped)}
 
     # ------------------------------------------------------------------ demonstrator
     def demo_action(self, rng: np.random.Generator) -> int:

@@ -25,6 +25,18 @@ Reward: :func:`shirt_reward` on the markers found by colour segmentation of the
 observation (``reward_source="image"``) or by rasterising the vertex positions
 (``reward_source="state"``).
 
+Outcome (the info of ``reset`` and of every ``step``; the paper's "Dueling DPN init folded
+it ... Dueling DQN could only achieve the first step"): :func:`fold_progress` on the same
+markers as the reward gives
+
+* ``info["sleeves_in"]`` (0-2): sleeves folded in: a sleeve marker hidden (covered, as the
+  reward reads it), or seen within :data:`SLEEVE_IN_DISTANCE` (L1) of the hem centre;
+* ``info["hem_up"]``: both hem markers seen and the hem term at least
+  :data:`HEM_UP_TERM` (the corners, together, at least half of the way up to TargetHem);
+* ``info["fold_stage"]`` (0-3): how many of Algorithm 3's steps are done, *in order*:
+  ``sleeves_in``, plus 1 for ``hem_up`` once both sleeves are in;
+* ``info["is_success"]``: ``fold_stage == 3``, the shirt folded.
+
 Scripted policies: :meth:`TShirtEnv.demo_action` (the noisy non-expert demonstrator used by
 ``dpnlab demo`` and ``init=demo``) and :meth:`TShirtEnv.expert_action` (a good scripted
 policy, the reference). Mean step reward over T = 8 from the flat start (seeds 0-7):
@@ -93,13 +105,70 @@ def shirt_reward(markers: Mapping[str, Marker]) -> tuple[float, dict]:
                                            "hem_term": float(hem_term)}
 
 
+#: A visible sleeve marker counts as folded in within this L1 distance of the hem centre:
+#: half the flat start's 0.80 (the sleeve end at least half of the way in). Measured from the
+#: flat start (seed 0): the scripted expert's first two steps leave the sleeve ends 0.27 and
+#: 0.34 from the hem centre, the demonstrator's 0.14-0.32.
+SLEEVE_IN_DISTANCE = 0.4
+#: The hem counts as up when both hem markers are seen and the hem term is at least this:
+#: |InitHem - TargetHem| = 0.592, half the term's best (1.184), i.e. the two corners on average
+#: at least half of the way from InitHem to TargetHem (the expert's hem fold: 0.85).
+HEM_UP_TERM = _l1(INIT_HEM["hem_r"], TARGET_HEM["hem_r"])
+
+
+def fold_progress(markers: Mapping[str, Marker]) -> dict:
+    """How far the fold of Algorithm 3 is (sleeves first, then the hem), from the markers the
+    reward reads (``markers`` as for :func:`shirt_reward`). Returns ``sleeves_in`` (0-2),
+    ``hem_up`` (bool), ``fold_stage`` (0-3) and ``is_success`` (``fold_stage == 3``).
+
+    * A sleeve is **in** when its marker is hidden -- covered by cloth folded onto it, the
+      reading :func:`shirt_reward` gives a hidden sleeve (its best value) -- or seen within
+      :data:`SLEEVE_IN_DISTANCE` (L1) of the hem centre ``c``, the mean of the visible hem
+      markers (the point the reward's sleeve term measures from); with no hem marker seen,
+      ``c`` is the hem's start centre (0.5, 0.8), the expert's fallback.
+    * The hem is **up** when both hem markers are seen and the reward's hem term is at least
+      :data:`HEM_UP_TERM`. Hidden hem markers are not "up", although the reward's sleeve term
+      reads "no hem marker seen" as the hem folded over: here that would count crumpling the
+      hem under the shirt (or, with ``marker_faces="front"``, turning it over anywhere) as a
+      fold. So with ``marker_faces="front"`` a real hem fold, which hides its markers, is not
+      seen as up either: the outcome is meant for the default ``"both"``.
+
+    Stages count **in order**, not as a set: ``fold_stage = sleeves_in + (1 if sleeves_in ==
+    2 and hem_up else 0)``. The two sleeves are interchangeable (either can be first), but the
+    hem is Algorithm 3's last step, folded up over the sleeves folded in (the reward is built
+    to "fold the hem after folding the sleeve"): a hem folded up with a sleeve still out is a
+    different, unfinished shape, not two thirds of the fold. Counted in order, a value means
+    exactly one thing (``k`` = the first ``k`` steps of the sequence are done in this state),
+    ``fold_stage == 3`` is the folded shirt, and the paper's "could only achieve the first
+    step" reads as ``fold_stage == 1``. ``sleeves_in`` and ``hem_up`` are returned too, so a
+    hem folded early is still seen. The stage is judged from the state alone: it does not
+    know in which order the actions were taken.
+    """
+    hems = [k for k in HEMS if markers[k].visible]
+    c = (np.mean([markers[k].position for k in hems], axis=0) if hems
+         else np.mean([INIT_HEM[k] for k in HEMS], axis=0))
+    sleeves_in = sum(1 for s in SLEEVES if not markers[s].visible
+                     or _l1(markers[s].position, c) <= SLEEVE_IN_DISTANCE)
+    hem_term = sum(_l1(INIT_HEM[k], TARGET_HEM[k]) - _l1(markers[k].position, TARGET_HEM[k])
+                   for k in hems)
+    hem_up = len(hems) == len(HEMS) and hem_term >= HEM_UP_TERM
+    stage = sleeves_in + (1 if sleeves_in == len(SLEEVES) and hem_up else 0)
+    return {"sleeves_in": int(sleeves_in), "hem_up": bool(hem_up), "fold_stage": int(stage),
+            "is_success": stage == 3}
+
+
 class TShirtEnv(ClothEnv):
     """``dpnlab/TShirt-v0``. Constructor keywords (all optional) are the task's parameters;
-    see :class:`tasks.cloth.base.ClothEnv` for the shared ones."""
+    see :class:`tasks.cloth.base.ClothEnv` for the shared ones.
+
+    Info of ``reset`` and ``step``: ``shirt_reward``, ``sleeve_term``, ``hem_term`` (the
+    reward), ``<marker>_visible``, the outcome ``fold_stage``, ``sleeves_in``, ``hem_up``,
+    ``is_success`` (:func:`fold_progress`), ``unstable``."""
 
     n_pick = 10
     n_drop = 20
     label_names = ("table", "shirt_front", "shirt_back", *(f"marker_{k}" for k in MARKERS))
+    outcome_keys = ("is_success", "fold_stage", "sleeves_in", "hem_up")
     DROP_U = (0.15, 0.325, 0.5, 0.675, 0.85)
     DROP_V = (0.208, 0.4, 0.6, 0.8)
     SLEEVE_TARGET = (0.5, 0.6)  # the demonstrator's sleeve drop when no hem marker is seen
@@ -175,6 +244,7 @@ class TShirtEnv(ClothEnv):
         terms = {"shirt_reward": r, **terms}
         for k, m in mk.items():
             terms[f"{k}_visible"] = m.visible
+        terms.update(fold_progress(mk))
         return r, terms
 
     # ------------------------------------------------------------------ scripted policies
