@@ -20,12 +20,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dpnlab.config import ConfigError, ReportConfig
+from dpnlab.report_data import METRIC_KEYS
 
 if TYPE_CHECKING:   # pandas, matplotlib, scipy, mlflow are imported once the arguments are good
     import pandas as pd
 
 REPORTS = "reports"                                   # the experiment of the report runs
-METRIC_KEYS = ("train/avg_reward", "eval/avg_reward", "bellman_error", "demo/avg_reward")
 TRACKING_KEYS = ("uri", "artifacts")                  # tracking.* keys the report reads
 NOTE_KEYS = ("params.note", "params.preset_note", "tags.note", "tags.preset_note")
 
@@ -173,15 +173,20 @@ def _param(r, *names: str) -> Any:
 
 
 def _state(r) -> str:
-    """One state per run: a divergence (tag) wins, then MLflow's status, then the tag."""
+    """One state per run, as it ended last: MLflow's status, with the ``status`` tag that every
+    end (or resume) sets. A ``diverged`` tag from an earlier end does not outlive a resume that
+    then FINISHED (the tag stays on the run; the status tag and the status moved on)."""
     status, tags = r.info.status, r.data.tags
-    if tags.get("diverged") or tags.get("status") == "diverged":
-        return "diverged"
+    last = tags.get("status")
     if status in ("RUNNING", "SCHEDULED"):
         return "running"
-    if status == "KILLED" or tags.get("status") == "killed":
+    if status == "FINISHED" and last in (None, "", "finished"):
+        return "finished"
+    if last == "diverged" or (tags.get("diverged") and last in (None, "", "failed")):
+        return "diverged"
+    if status == "KILLED" or last == "killed":
         return "killed"
-    if status == "FAILED" or tags.get("status") == "failed":
+    if status == "FAILED" or last == "failed":
         return "failed"
     return "finished"
 
@@ -198,7 +203,8 @@ def load(client, runs: list) -> tuple[pd.DataFrame, pd.DataFrame]:
                "n_dof": _param(r, "task.n_dof"), "algo": _param(r, "algo.name") or r.data.tags.get("algo"),
                "init": _param(r, "init.name") or r.data.tags.get("init") or "none",
                "eta": _param(r, "eta"), "seed": _param(r, "seed"),
-               "diverged": r.data.tags.get("diverged", "")}
+               "diverged": r.data.tags.get("diverged", ""),
+               "start_time": r.info.start_time, "end_time": r.info.end_time}
         row |= {f"params.{k}": v for k, v in r.data.params.items()}
         row |= {f"tags.{k}": v for k, v in r.data.tags.items() if not k.startswith("mlflow.")}
         row["note"] = next((row[k] for k in NOTE_KEYS if row.get(k) not in (None, "", "None")), None)
@@ -217,20 +223,40 @@ def load(client, runs: list) -> tuple[pd.DataFrame, pd.DataFrame]:
 
 def split_by(runs: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
     """``report.by``: more group keys. Each run's values of ``keys`` (a param such as
-    ``learn.gamma`` or ``task.zero_pose``, or ``note``) join its algorithm's label, so that
-    runs of one algorithm that differ in them become separate groups, lines and rows."""
-    if not keys:
-        return runs
-    cols = []
-    for k in keys:
-        col = k if k in runs.columns and not k.startswith(("params.", "tags.")) else f"params.{k}"
-        if col not in runs.columns:
-            raise ConfigError(f"report.by: no run of the selection has a param {k!r}")
-        cols.append((k, col))
-    runs = runs.copy()
-    extra = runs.apply(lambda r: ", ".join(f"{k}={r[c]}" if k != "note" else str(r[c]) for k, c in cols), axis=1)
-    runs["algo"] = runs["algo"].astype(str) + " [" + extra + "]"
-    return runs
+    ``learn.gamma`` or ``task.zero_pose``, or ``note``) go into its ``variant``, so that runs of
+    one algorithm that differ in them become separate groups, lines and rows (params that differ
+    inside a group join it anyway: :func:`dpnlab.report_data.prepare`)."""
+    return prepare(runs, keys)[0]
+
+
+def prepare(runs: pd.DataFrame, keys: list[str] | None = None) -> tuple[pd.DataFrame, list[str]]:
+    """:func:`dpnlab.report_data.prepare` with a bad ``report.by`` key as a ConfigError."""
+    from dpnlab import report_data
+    try:
+        return report_data.prepare(runs, keys or [])
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+
+
+def check_out(out: Path) -> None:
+    """``report.out`` must be a folder that can be made (or is one): a ConfigError naming it
+    otherwise, before anything is written or loaded."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"report.out: {out} exists and is not a folder")
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ConfigError(f"report.out: {parent} is not a folder (in {out})")
+    if not out.exists():
+        try:   # a probe that leaves nothing behind: mkdir then rmdir the topmost missing folder
+            top = out
+            while not top.parent.exists():
+                top = top.parent
+            top.mkdir()
+            top.rmdir()
+        except OSError as err:
+            raise ConfigError(f"report.out: cannot create {out}: {err.strerror or err}") from None
 
 
 # ---------------------------------------------------------------------------------- output
@@ -252,7 +278,8 @@ def selection_text(opts: Options) -> dict[str, str]:
             "report.filter": cfg.filter or "", "report.threshold": threshold}
 
 
-def write(out: Path, runs: pd.DataFrame, metrics: pd.DataFrame, summary: pd.DataFrame, opts: Options) -> list[Path]:
+def write(out: Path, runs: pd.DataFrame, metrics: pd.DataFrame, summary: pd.DataFrame, opts: Options,
+          warnings: list[str] = ()) -> list[Path]:
     """The figures and the two summary files into ``out``; returns the paths written."""
     from dpnlab.report_figures import FIGURES, notes
     out.mkdir(parents=True, exist_ok=True)
@@ -266,8 +293,14 @@ def write(out: Path, runs: pd.DataFrame, metrics: pd.DataFrame, summary: pd.Data
     head += [f"- {k}: `{v}`" for k, v in selection_text(opts).items() if v]
     if notes(runs):
         head.append(f"- preset: {notes(runs)}")
-    head += ["- only FINISHED runs are averaged (`seeds`); the others are counted in "
-             "running/failed/killed/diverged", "- intervals: 95 % percentile bootstrap of the mean over seeds", ""]
+    head += [f"- warning: {w}" for w in warnings]
+    head += ["- only FINISHED runs are averaged (`seeds`, one run per seed); the others are counted in "
+             "running/failed/killed/diverged/duplicate",
+             "- groups: task, n_dof, algo, init, η and `variant` (every config param that differs inside one)",
+             "- final values: at `iterations`, the last iteration every seed of the group reached (`samples` "
+             "there); `train_auc`: mean train reward over iterations 1..`iterations`; `outcome`: the task's "
+             "measure (final value; n/a/NaN where not logged), `success`: share of successful episodes",
+             "- intervals: 95 % percentile bootstrap of the mean over seeds", ""]
     table = summary.to_markdown(index=False, floatfmt=".4g") if len(summary) else "(no groups)"
     (out / "summary.md").write_text("\n".join(head) + "\n" + table + "\n")
     written += [out / "summary.csv", out / "summary.md"]
@@ -300,41 +333,57 @@ def _print_summary(summary: pd.DataFrame) -> None:
     for r in summary.to_dict("records"):
         dof = "" if pd.isna(r["n_dof"]) else f" {r['n_dof']}-DOF"
         init = "+demo" if r["init"] == "demo" else ""
-        others = ", ".join(f"{r[s]} {s}" for s in ("running", "failed", "killed", "diverged") if r[s])
-        rows.append({"group": f"{r['task']}{dof} {r['algo']}{init} η={r['eta']:g}", "seeds": r["seeds"],
+        others = ", ".join(f"{r[s]} {s}" for s in ("running", "failed", "killed", "diverged", "duplicate") if r[s])
+        variant = f" [{r['variant']}]" if r.get("variant") else ""
+        rows.append({"group": f"{r['task']}{dof} {r['algo']}{init}{variant} η={r['eta']:g}", "seeds": r["seeds"],
                      "train": pm(r["final_train_mean"], r["final_train_std"]),
                      "eval": pm(r["final_eval_mean"], r["final_eval_std"]),
                      "bellman": "" if pd.isna(r["bellman_mean"]) else r["bellman_mean"],
+                     "outcome": f"{r['outcome']} " + ("n/a" if pd.isna(r["outcome_train_mean"])
+                                                      else f"{r['outcome_train_mean']:.3g}"),
+                     "success": "n/a" if pd.isna(r["success_train_mean"]) else f"{r['success_train_mean']:.2f}",
                      "to threshold": "" if pd.isna(r["samples_to_threshold"]) else int(r["samples_to_threshold"]),
                      "not finished": others})
-    cols = ["group", "seeds", "train", "eval", "bellman", "to threshold", "not finished"]
+    cols = ["group", "seeds", "train", "eval", "bellman", "outcome", "success", "to threshold", "not finished"]
     console.console.print(console.table(f"report: final rewards over finished seeds ({len(rows)} groups)",
                                         rows, cols))
+
+
+def collect(opts: Options) -> tuple[Any, pd.DataFrame, pd.DataFrame, list[str]]:
+    """Store, selection, the two tables, grouped (:func:`prepare`): (client, runs, metrics,
+    warnings). Every problem of the user's input is a ConfigError, raised before anything is
+    written."""
+    from dpnlab.tracking import default_uri
+    opts.uri = opts.uri or default_uri()
+    client = _client(opts.uri)
+    selected = select(client, opts)
+    if not selected:
+        raise ConfigError(f"no runs selected ({', '.join(f'{k}={v}' for k, v in selection_text(opts).items() if v)}"
+                          f" in {opts.uri})")
+    runs, metrics = load(client, selected)
+    runs, warnings = prepare(runs, opts.report.by or [])
+    return client, runs, metrics, warnings
+
+
+def warn(warnings: list[str]) -> None:
+    for w in warnings:
+        print(f"dpnlab: warning: {w}", file=sys.stderr)
 
 
 def main(argv: list[str]) -> int:
     try:
         opts = parse_args(argv)
-        from dpnlab.tracking import default_uri
-        opts.uri = opts.uri or default_uri()
-        client = _client(opts.uri)
-        selected = select(client, opts)
-        if not selected:
-            raise ConfigError(f"no runs selected ({', '.join(f'{k}={v}' for k, v in selection_text(opts).items() if v)}"
-                              f" in {opts.uri})")
+        if opts.report.out:
+            check_out(Path(opts.report.out))
+        client, runs, metrics, warnings = collect(opts)
     except ConfigError as err:
         print(f"dpnlab: error: {err}", file=sys.stderr)
         return 2
-    from dpnlab.report_figures import summarize
-    runs, metrics = load(client, selected)
-    try:
-        runs = split_by(runs, opts.report.by or [])
-    except ConfigError as err:
-        print(f"dpnlab: error: {err}", file=sys.stderr)
-        return 2
+    from dpnlab.report_data import summarize
+    warn(warnings)
     summary = summarize(runs, metrics, opts.report.threshold)
     out = _out_dir(opts.report)
-    write(out, runs, metrics, summary, opts)
+    write(out, runs, metrics, summary, opts, warnings)
     run_id = log_report(opts, out, len(runs))
     _print_summary(summary)
     from dpnlab import console

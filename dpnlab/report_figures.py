@@ -1,15 +1,11 @@
-"""Aggregation over seeds and the report's figures, from two plain tables (never from MLflow).
+"""The report's figures, from the two plain tables of :mod:`dpnlab.report_data` (never from MLflow).
 
-``runs``: one row per MLflow run with the columns of :data:`GROUP`, ``run_id``, ``state``
-(finished | running | failed | killed | diverged) and ``note``; ``metrics``: the long table
-of metric histories (``run_id, key, step, value``). :mod:`dpnlab.report` builds both from the
-store; tests build them by hand. Only FINISHED runs are averaged; the others are counted
-(:func:`summarize`) and marked (divergent runs on ``eta.png``), never averaged in.
-
-Intervals are percentile bootstrap 95 % intervals of the mean over seeds
-(:func:`scipy.stats.bootstrap`, fixed generator so a report is reproducible). rliable's
-stratified bootstrap was the first choice, but it pins ``arch < 8`` and arch 7 fails to
-import with pandas 3 (``deprecate_kwarg``), so it does not install cleanly here.
+Only FINISHED runs are drawn (averaged over seeds, aligned on the iteration index); divergent
+runs are marked on ``eta.png``. A curve's point that averages fewer seeds than its line has
+(a seed resumed for more iterations, a metric some iteration did not log) is drawn as a hollow
+circle, and the line's label says how many such points it has. Where any run logged the
+task's outcome measure (``train/final_distance``, ``train/flipped``, ``train/fold_stage`` and
+their ``eval/`` twins), ``curves.png`` has two more rows for it, beside the reward.
 """
 
 from __future__ import annotations
@@ -19,92 +15,28 @@ import math
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
-from scipy import stats
 
-GROUP = ["task", "n_dof", "algo", "init", "eta"]      # one summary row / one line per group
+from dpnlab.report_data import (  # noqa: F401  (re-exported: the report's public aggregation names)
+    BELLMAN,
+    BELLMAN_ITERATIONS,
+    DEMO,
+    EVAL,
+    GROUP,
+    STATES,
+    TASK_OUTCOME,
+    TRAIN,
+    final_values,
+    finished,
+    groups,
+    history,
+    interval,
+    seed_curve,
+    summarize,
+    with_iterations,
+)
+
 PANEL = ["task", "n_dof"]                             # one panel per task / DOF
-TRAIN, EVAL, BELLMAN, DEMO = "train/avg_reward", "eval/avg_reward", "bellman_error", "demo/avg_reward"
 REFERENCE_ALGOS = ("random",)                         # drawn as levels, not as learners
-BELLMAN_ITERATIONS = 15                               # Fig. 7 and the summary's bellman_mean
-STATES = ("running", "failed", "killed", "diverged")  # counted in the summary
-
-
-# ---------------------------------------------------------------------------------- statistics
-def interval(values: np.ndarray, seed: int = 0) -> tuple[float, float]:
-    """95 % percentile-bootstrap interval of the mean; NaN with fewer than two values."""
-    values = np.asarray(values, dtype=float)
-    values = values[np.isfinite(values)]
-    if len(values) < 2:
-        return math.nan, math.nan
-    if np.all(values == values[0]):
-        return float(values[0]), float(values[0])
-    ci = stats.bootstrap((values,), np.mean, n_resamples=2000, method="percentile",
-                         rng=np.random.default_rng(seed)).confidence_interval
-    return float(ci.low), float(ci.high)
-
-
-def finished(runs: pd.DataFrame) -> pd.DataFrame:
-    return runs[runs["state"] == "finished"]
-
-
-def history(metrics: pd.DataFrame, key: str, run_ids) -> pd.DataFrame:
-    """One metric of some runs, one value per (run, step): the last logged one wins."""
-    m = metrics[(metrics["key"] == key) & metrics["run_id"].isin(list(run_ids))]
-    return m.drop_duplicates(["run_id", "step"], keep="last").sort_values(["run_id", "step"])
-
-
-def final_values(metrics: pd.DataFrame, key: str, run_ids) -> pd.Series:
-    """Each run's value at its last logged step (run_id -> value)."""
-    return history(metrics, key, run_ids).groupby("run_id")["value"].last()
-
-
-def seed_curve(metrics: pd.DataFrame, key: str, run_ids, by_iteration: bool = False) -> pd.DataFrame:
-    """Mean and 95 % interval over runs at each step (or iteration index 1, 2, ... of each run)."""
-    h = history(metrics, key, run_ids).copy()
-    if by_iteration:
-        h["step"] = h.groupby("run_id").cumcount() + 1
-    rows = []
-    for step, vals in h.groupby("step")["value"]:
-        lo, hi = interval(vals.to_numpy())
-        rows.append({"step": step, "mean": float(vals.mean()), "lo": lo, "hi": hi, "n": len(vals)})
-    return pd.DataFrame(rows, columns=["step", "mean", "lo", "hi", "n"])
-
-
-def groups(runs: pd.DataFrame, keys: list[str] = GROUP):
-    """``groupby`` that keeps NaN keys (cloth tasks have no n_dof), in sorted order."""
-    return runs.groupby(keys, dropna=False, sort=True)
-
-
-def summarize(runs: pd.DataFrame, metrics: pd.DataFrame, threshold: float | None = None) -> pd.DataFrame:
-    """One row per group: seeds averaged, final rewards (mean, ddof=1 std, interval), mean
-    Bellman error over the first 15 iterations, samples to ``threshold``, and run counts."""
-    rows = []
-    for key, g in groups(runs):
-        done = finished(g)["run_id"]
-        row = dict(zip(GROUP, key if isinstance(key, tuple) else (key,)))
-        row["seeds"] = len(done)
-        for name, metric in (("train", TRAIN), ("eval", EVAL)):
-            final = final_values(metrics, metric, done)
-            row[f"final_{name}_mean"] = float(final.mean()) if len(final) else math.nan
-            row[f"final_{name}_std"] = float(final.std(ddof=1)) if len(final) > 1 else math.nan
-            row[f"final_{name}_ci_low"], row[f"final_{name}_ci_high"] = interval(final.to_numpy())
-        be = history(metrics, BELLMAN, done).groupby("run_id").head(BELLMAN_ITERATIONS)
-        per_run = be.groupby("run_id")["value"].mean()
-        row["bellman_mean"] = float(per_run.mean()) if len(per_run) else math.nan
-        row["samples_to_threshold"] = math.nan
-        if threshold is not None and len(done):
-            curve = seed_curve(metrics, TRAIN, done)
-            reached = curve[curve["mean"] >= threshold]
-            if len(reached):
-                row["samples_to_threshold"] = float(reached["step"].iloc[0])
-        row["runs"] = len(g)
-        for state in STATES:
-            row[state] = int((g["state"] == state).sum())
-        rows.append(row)
-    out = pd.DataFrame(rows)
-    if len(out):
-        out["n_dof"] = out["n_dof"].astype("Int64")
-    return out
 
 
 # ---------------------------------------------------------------------------------- drawing
@@ -123,11 +55,19 @@ def panel_title(panel: tuple) -> str:
     return str(task) if pd.isna(n_dof) else f"{task} {int(n_dof)}-DOF"
 
 
+def line_label(algo, init, variant="") -> str:
+    """A line's name: ``algo``, ``+demo`` with demonstrations, `` [variant]`` where the group has one."""
+    label = f"{algo}+demo" if init == "demo" else str(algo)
+    return f"{label} [{variant}]" if isinstance(variant, str) and variant else label
+
+
 def _lines(runs: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
-    """(label, runs) per algorithm × init of one panel, × η where that pair has several."""
+    """(label, runs) per algorithm × init × variant of one panel, × η where that has several."""
+    if "variant" not in runs.columns:
+        runs = runs.assign(variant="")
     out = []
-    for (algo, init), g in groups(runs, ["algo", "init"]):
-        label = f"{algo}+demo" if init == "demo" else str(algo)
+    for (algo, init, variant), g in groups(runs, ["algo", "init", "variant"]):
+        label = line_label(algo, init, variant)
         etas = sorted(g["eta"].dropna().unique())
         if len(etas) > 1:
             out += [(f"{label} η={eta:g}", g[g["eta"] == eta]) for eta in etas]
@@ -187,9 +127,16 @@ def _style(label: str, index: int = 0) -> dict:
 
 
 def _band(ax, curve: pd.DataFrame, label: str, index: int = 0) -> None:
+    """Mean line, 95 % band, and a hollow circle on each point that averages fewer seeds than
+    the line has (the label counts them)."""
+    partial = curve[~curve["full"].astype(bool)] if "full" in curve else curve.iloc[:0]
+    if len(partial):
+        label = f"{label}, {len(partial)} point(s) with fewer seeds: ○"
     (line,) = ax.plot(curve["step"], curve["mean"], marker=".", label=label, **_style(label, index))
     if curve["lo"].notna().any():
         ax.fill_between(curve["step"], curve["lo"], curve["hi"], alpha=0.2, color=line.get_color())
+    if len(partial):
+        ax.scatter(partial["step"], partial["mean"], s=40, facecolors="none", edgecolors=line.get_color(), zorder=3)
 
 
 def reference_levels(runs: pd.DataFrame, metrics: pd.DataFrame) -> dict[str, float]:
@@ -205,26 +152,41 @@ def reference_levels(runs: pd.DataFrame, metrics: pd.DataFrame) -> dict[str, flo
     return levels
 
 
+def outcome_rows(runs: pd.DataFrame, metrics: pd.DataFrame) -> list[tuple[str, str]]:
+    """The rows ``curves.png`` adds for the outcome measures: ("train"/"eval", measure) for each
+    measure of the selection's tasks (:data:`TASK_OUTCOME`) that some run logged."""
+    logged = set(metrics["key"].unique()) if len(metrics) else set()
+    measures = sorted({TASK_OUTCOME[t] for t in runs["task"].dropna().unique() if t in TASK_OUTCOME})
+    return [(side, m) for m in measures for side in ("train", "eval") if f"{side}/{m}" in logged]
+
+
 def draw_curves(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
-    """``curves.png``: train (top row) and greedy eval (bottom row) reward against samples,
-    mean and 95 % interval over finished seeds, one column per task / DOF, one line per
-    algorithm × init, demo and random levels as dashed reference lines (Figs. 5, 9, 11)."""
+    """``curves.png``: train (top row) and greedy eval (second row) reward against samples,
+    mean and 95 % interval over finished seeds aligned on the iteration, one column per task /
+    DOF, one line per algorithm × init (× variant), demo and random levels as dashed reference
+    lines (Figs. 5, 9, 11); below them a row per logged outcome measure (train, eval) of the
+    tasks (reacher final distance, handkerchief flipped share, t-shirt fold stage)."""
     title = "learning curves (mean step reward; band: 95 % bootstrap interval over seeds)"
     panels = _panels(runs)
     if not panels:
         return _empty(title, runs, "no runs")
-    fig, axes = _figure(title, runs, 2, len(panels))
+    metrics = with_iterations(metrics)
+    extra = outcome_rows(runs, metrics)
+    rows = [(TRAIN, "train", True), (EVAL, "greedy eval", True)]
+    rows += [(f"{side}/{m}", f"{'train' if side == 'train' else 'greedy eval'} {m}", False) for side, m in extra]
+    fig, axes = _figure(title, runs, len(rows), len(panels))
     for col, panel in enumerate(panels):
         here = _in_panel(runs, panel)
         levels = reference_levels(here, metrics)
         learners = finished(here[~here["algo"].isin(REFERENCE_ALGOS)])
-        for row, (metric, what) in enumerate(((TRAIN, "train"), (EVAL, "greedy eval"))):
+        for row, (metric, what, reward) in enumerate(rows):
             ax = axes[row, col]
-            for k, (label, g) in enumerate(_lines(learners)):
+            wanted = reward or metric.split("/", 1)[1] == TASK_OUTCOME.get(panel[0])
+            for k, (label, g) in enumerate(_lines(learners) if wanted else []):
                 curve = seed_curve(metrics, metric, g["run_id"])
                 if len(curve):
                     _band(ax, curve, f"{label} (n={g['run_id'].nunique()})", k)
-            for (name, level), style in zip(levels.items(), ("--", ":")):
+            for (name, level), style in zip(levels.items() if reward else (), ("--", ":")):
                 ax.axhline(level, linestyle=style, color="black" if name.startswith("demo") else "grey",
                            label=name)
             ax.set_title(f"{panel_title(panel)} — {what}", fontsize=10)
@@ -233,7 +195,9 @@ def draw_curves(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
             if ax.get_lines():
                 ax.legend(fontsize=7)
             else:
-                ax.text(0.5, 0.5, "no finished runs", ha="center", va="center", transform=ax.transAxes)
+                why = "no finished runs" if reward or wanted else "not this task's measure"
+                why = "not logged" if wanted and not reward and len(learners) else why
+                ax.text(0.5, 0.5, why, ha="center", va="center", transform=ax.transAxes)
     return fig
 
 
@@ -242,6 +206,7 @@ def draw_eta(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
     95 % interval over finished seeds; each divergent run a red × at its η on the axis
     bottom (Fig. 6)."""
     title = "final train reward against η (× = diverged run)"
+    metrics = with_iterations(metrics)
     runs = runs[~runs["algo"].isin(REFERENCE_ALGOS) & (runs["eta"] > 0)]
     panels = _panels(runs)
     if not panels:
@@ -249,13 +214,17 @@ def draw_eta(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
     fig, axes = _figure(title, runs, 1, len(panels))
     for col, panel in enumerate(panels):
         ax, here = axes[0, col], _in_panel(runs, panel)
-        for (algo, init), g in groups(finished(here), ["algo", "init"]):
-            final = final_values(metrics, TRAIN, g["run_id"]).rename("value").to_frame()
-            final = final.join(g.set_index("run_id")["eta"])
-            pts = [(eta, v.mean(), *interval(v.to_numpy())) for eta, v in final.groupby("eta")["value"]]
+        done = finished(here)
+        done = done if "variant" in done.columns else done.assign(variant="")
+        for (algo, init, variant), g in groups(done, ["algo", "init", "variant"]):
+            pts = []
+            for eta, ge in g.groupby("eta"):   # final values per η: each η's own common last iteration
+                v = final_values(metrics, TRAIN, ge["run_id"])
+                if len(v):
+                    pts.append((eta, v.mean(), *interval(v.to_numpy())))
             if pts:
                 etas, means, lo, hi = map(np.array, zip(*pts))
-                label = f"{algo}+demo" if init == "demo" else str(algo)
+                label = line_label(algo, init, variant)
                 (line,) = ax.plot(etas, means, marker="o", label=label, **_style(label))
                 ax.fill_between(etas, lo, hi, alpha=0.2, color=line.get_color())
         div = here[here["state"] == "diverged"]
@@ -273,8 +242,10 @@ def draw_eta(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
 
 def draw_bellman(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
     """``bellman.png``: Bellman error per iteration (1..15), mean and 95 % interval over
-    finished seeds, one line per algorithm × init (× η where several) (Fig. 7)."""
+    finished seeds, one line per algorithm × init (× η where several) (Fig. 7). Iterations are
+    numbered by the run's iteration index, so one that logged no Bellman error keeps its place."""
     title = "Bellman error per iteration (Eq. 18), mean over seeds"
+    metrics = with_iterations(metrics)
     runs = runs[~runs["algo"].isin(REFERENCE_ALGOS)]
     have = set(metrics.loc[metrics["key"] == BELLMAN, "run_id"])
     runs = runs[runs["run_id"].isin(have)]
@@ -285,7 +256,7 @@ def draw_bellman(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
     for col, panel in enumerate(panels):
         ax = axes[0, col]
         for k, (label, g) in enumerate(_lines(finished(_in_panel(runs, panel)))):
-            curve = seed_curve(metrics, BELLMAN, g["run_id"], by_iteration=True)
+            curve = seed_curve(metrics, BELLMAN, g["run_id"], by_iteration=True)   # by iteration index
             curve = curve[curve["step"] <= BELLMAN_ITERATIONS]
             if len(curve):
                 _band(ax, curve, label, k)

@@ -259,9 +259,9 @@ def test_report_by_splits_groups_and_lines_share_colour_by_algo():
                             "value": [-1.0, -0.5, -0.7, -0.2]})
     split = split_by(runs, ["learn.gamma"])
     s = summarize(split, metrics)
-    got = {(r.algo, r.init): (r.seeds, r.final_train_mean) for r in s.itertuples()}
-    assert got == {("ddpn [learn.gamma=0.9]", "none"): (1, -1.0), ("ddpn [learn.gamma=0.99]", "none"): (2, -0.6),
-                   ("ddpn [learn.gamma=0.99]", "demo"): (1, -0.2)}
+    got = {(r.algo, r.variant, r.init): (r.seeds, r.final_train_mean) for r in s.itertuples()}
+    assert got == {("ddpn", "learn.gamma=0.9", "none"): (1, -1.0), ("ddpn", "learn.gamma=0.99", "none"): (2, -0.6),
+                   ("ddpn", "learn.gamma=0.99", "demo"): (1, -0.2)}
     assert summarize(runs, metrics)["seeds"].tolist() == [1, 3]          # without by: one group per init
     with pytest.raises(ConfigError, match="report.by"):
         split_by(runs, ["learn.nothing"])
