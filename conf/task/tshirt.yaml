@@ -14,6 +14,7 @@ task:
   stiffness: 20000.0     # Young's modulus of the bending elasticity, Pa
   friction: 0.8          # cloth-cloth and cloth-table friction
   render_size: 336       # rgb_array frames for people
+  # outcome in info (no key here): fold_stage 0-3 (sleeve, sleeve, hem, in order), is_success = folded
 eta: 1.0            # η
 iterations: 3       # I: 5 x 8 x 3 = 120 samples, about the paper's 112
 learn:

@@ -28,6 +28,10 @@ handkerchief over in about 15 steps"):
   a red face lifted nearer the camera or stretched can read slightly above 1. The labels are
   the reward's (``reward_source``: segmented image or rasterised state), at ``obs_size``.
 * ``info["is_success"]``: ``flipped >= success_flipped`` (default 0.8, the paper's 80 %).
+
+Measured (seeds 0-2, flat start): ``flipped`` after 15 steps -- demonstrator 0.15, 0.57,
+0.18; random 0.67, 0.27, 0.34; the most any of these six episodes showed in 30 steps was 0.72,
+so none succeeded. A whole-cloth flip exists (a mirrored flat cloth reads 1.0 +- 0.03).
 """
 
 from __future__ import annotations

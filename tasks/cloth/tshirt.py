@@ -37,6 +37,12 @@ markers as the reward gives
   ``sleeves_in``, plus 1 for ``hem_up`` once both sleeves are in;
 * ``info["is_success"]``: ``fold_stage == 3``, the shirt folded.
 
+Measured, ``fold_stage`` after each of T = 8 steps from the flat start (seeds 0-3): expert
+1, 2, 1, 3, 3, 3, 3, 3 every seed (its hem fold leaves a sleeve end showing at the fold's edge,
+0.42 from the hem centre, which its next step tucks in); demonstrator final 2, 3, 2, 2;
+random final 1, 1, 1, 0 (random drops crumple the shirt over a sleeve end, and a hidden sleeve
+counts as folded in, as the reward reads it: random play reaches 2 on the way).
+
 Scripted policies: :meth:`TShirtEnv.demo_action` (the noisy non-expert demonstrator used by
 ``dpnlab demo`` and ``init=demo``) and :meth:`TShirtEnv.expert_action` (a good scripted
 policy, the reference). Mean step reward over T = 8 from the flat start (seeds 0-7):
