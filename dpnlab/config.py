@@ -65,7 +65,7 @@ class AlgoConfig:
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
     epsilon_fraction: float = 0.5
-    target_every: int = 150
+    target_every: Optional[int] = None   # None: one iteration of samples, M·T (resolved by validate)
     replay: int = 100000
 
 
@@ -187,11 +187,16 @@ def validate(cfg: DictConfig | dict) -> Config:
     _check(0.0 <= A.epsilon_end <= A.epsilon_start <= 1.0, "algo.epsilon_start",
            "need 0 <= algo.epsilon_end <= algo.epsilon_start <= 1", (A.epsilon_start, A.epsilon_end))
     _check(A.epsilon_fraction > 0, "algo.epsilon_fraction", "must be > 0", A.epsilon_fraction)
+    if A.target_every is None:   # "one iteration of samples": 150 reacher/handkerchief, 40 t-shirt
+        A.target_every = L.episodes * L.steps
     _check(A.target_every >= 1, "algo.target_every", "must be >= 1", A.target_every)
     _check(A.replay >= L.batch_size, "algo.replay", "must be at least one minibatch", A.replay)
     if L.update_every == "step":
         _check(A.family in ("dqn",), "learn.update_every",
                f"'step' is the DQN schedule; algo={A.name} learns per episode or iteration", L.update_every)
+        _check(A.target_every <= c.total_steps, "algo.target_every",
+               f"the run's {c.total_steps} samples (iterations x learn.episodes x learn.steps) give no "
+               f"target copy at all (θ⁻ would stay the initial net): use at most {c.total_steps}", A.target_every)
     _check(c.init.name in ("none", "demo"), "init", "must be none or demo", c.init.name)
     if c.init.name == "demo":
         _check(L.demo_samples >= 1, "learn.demo_samples", "must be >= 1 with init=demo", L.demo_samples)

@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dpnlab.agents import dpn, dqn
-from dpnlab.metrics import Diverged
+from dpnlab.metrics import Diverged, episode_outcome
 from dpnlab.precision import resolve_stack
 
 if TYPE_CHECKING:
@@ -44,7 +44,9 @@ Outcome = dict[str, float] | Diverged
 
 
 def new_timers() -> dict:
-    return {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0}
+    """A seed's accumulators for one phase (training episodes, or the greedy evaluation):
+    seconds, losses, unstable episodes, and each finished episode's outcome (its last step)."""
+    return {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0, "outcomes": []}
 
 
 def stackable(run: Run) -> bool:
@@ -98,10 +100,12 @@ class Group:
         """One episode (≤ T steps) of each seed in ``idx``, in lockstep; mean step reward per seed.
 
         ``learn``: store the transitions (and, under DQN's per-step schedule, take its gradient
-        step). A seed whose per-step update diverges ends its episode and is reported through
-        ``timers[i]["diverged"]``."""
+        step). A seed whose acting or per-step update diverges ends its episode and is reported
+        through ``timers[i]["diverged"]``; the others go on. Each episode's outcome (its last
+        step's reward and the env's outcome measures) is appended to ``timers[i]["outcomes"]``
+        when ``timers[i]`` has that list. Envs of seeds not in ``idx`` are not touched."""
         cfg = self.cfg
-        all_seeds = [0] * self.S
+        all_seeds: list[int | None] = [None] * self.S
         for i, s in zip(idx, seeds):
             all_seeds[i] = s
         before = self.envs.seconds
@@ -115,7 +119,11 @@ class Group:
                 break
             actions: list[int | None] = [None] * self.S
             for i in sorted(running):
-                actions[i] = self.runs[i].agent.act(obs[i], greedy=greedy)
+                try:
+                    actions[i] = self.runs[i].agent.act(obs[i], greedy=greedy)
+                except Diverged as err:   # e.g. exp(η·A) overflowed on a state not in D
+                    timers[i]["diverged"] = err
+                    running.discard(i)
             before = self.envs.seconds
             results = self.envs.step(actions)
             self._charge_env(sorted(running), timers, before)
@@ -131,6 +139,8 @@ class Group:
                 obs[i] = nobs
                 if term or trunc:
                     running.discard(i)
+                    if "outcomes" in timers[i] and "diverged" not in timers[i]:
+                        timers[i]["outcomes"].append(episode_outcome(r, info))
         return {i: total[i] / max(steps[i], 1) for i in idx}
 
     def _charge_env(self, idx: list[int], timers: dict[int, dict], before: float) -> None:
@@ -234,10 +244,10 @@ class Group:
             self.runs[i].begin_iteration()
         rewards: dict[int, list[float]] = {i: [] for i in idx}
 
-        def going() -> list[int]:
-            for i in idx:
-                if "diverged" in timers[i] and i not in failed:
-                    failed[i] = timers[i]["diverged"]
+        def going(phase: dict[int, dict] = timers) -> list[int]:
+            for i in phase:
+                if "diverged" in phase[i] and i not in failed:
+                    failed[i] = phase[i]["diverged"]
             return [i for i in idx if i not in failed]
 
         for m in range(cfg.learn.episodes):
@@ -257,11 +267,13 @@ class Group:
         eval_timers = {i: new_timers() for i in now}
         evals: dict[int, list[float]] = {i: [] for i in now}
         for k in range(cfg.learn.eval_episodes):
+            now = going(eval_timers)   # a seed that diverged while acting greedily acts no more
             res = self.episodes(now, [episode_seed(self.runs[i].cfg.seed, 1,
                                                    self.runs[i].state.iteration * cfg.learn.eval_episodes + k)
                                       for i in now], True, False, eval_timers)
             for i in now:
                 evals[i].append(res[i])
+        going(eval_timers)
         out: dict[int, Outcome] = {}
         for i in idx:
             if i in failed:

@@ -26,7 +26,7 @@ from dpnlab.agents import agent_class
 from dpnlab.config import Config, ConfigError
 from dpnlab.group import stackable
 from dpnlab.memory import Memory
-from dpnlab.metrics import Diverged, check_divergence, iteration_metrics
+from dpnlab.metrics import Diverged, check_divergence, iteration_metrics, outcome_metrics
 from dpnlab.precision import resolve_precision, resolve_stack
 
 log = logging.getLogger(__name__)
@@ -173,6 +173,8 @@ class Run:
         metrics = {"train/avg_reward": float(np.mean(rewards)), "eval/avg_reward": float(np.mean(evals)),
                    "loss": float(np.mean(losses)) if losses else math.nan,
                    "time/env_s": timers["env"], "time/update_s": timers["update"],
+                   **outcome_metrics("train", timers.get("outcomes", [])),
+                   **outcome_metrics("eval", eval_timers.get("outcomes", [])),
                    **iteration_metrics(self.agent, self._before, self.memory, cfg.learn.memory)}
         if self.cfg.algo.family == "dqn":
             metrics["epsilon"] = self.agent.epsilon()

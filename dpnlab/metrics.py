@@ -20,6 +20,30 @@ import torch
 from dpnlab import targets
 from dpnlab.memory import Memory
 
+#: what an env reports in ``info`` at an episode's last step (tasks/: reacher, cloth) → the
+#: metric logged per iteration as ``train/<name>`` and ``eval/<name>`` (mean over its episodes)
+OUTCOMES = {"is_success": "success", "distance": "final_distance", "flipped": "flipped",
+            "fold_stage": "fold_stage"}
+
+
+def episode_outcome(reward: float, info: dict) -> dict[str, float]:
+    """An episode's outcome from its last step: the step's reward (``final_reward``) and each
+    measure of :data:`OUTCOMES` the env reported (the paper reports these, not the mean reward:
+    "about 80 % turned over", "folded")."""
+    out = {"final_reward": float(reward)}
+    for key, name in OUTCOMES.items():
+        if key in info and info[key] is not None:
+            out[name] = float(info[key])
+    return out
+
+
+def outcome_metrics(prefix: str, outcomes: list[dict[str, float]]) -> dict[str, float]:
+    """``<prefix>/<name>``: the mean over episodes of each outcome every episode reported."""
+    if not outcomes:
+        return {}
+    names = set(outcomes[0]).intersection(*outcomes[1:])
+    return {f"{prefix}/{n}": sum(o[n] for o in outcomes) / len(outcomes) for n in sorted(names)}
+
 
 class Diverged(RuntimeError):
     """Learning blew up: NaN/inf or exploding values. Carries the reason for the run's tag."""

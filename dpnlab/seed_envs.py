@@ -274,19 +274,22 @@ class SeedEnvs:
             raise RuntimeError("SeedEnvs is closed")
 
     # ------------------------------------------------------------------ the API
-    def reset(self, seeds: Sequence[int]) -> list[np.ndarray]:
-        """The observation of each env after ``env_i.reset(seed=seeds[i])``."""
+    def reset(self, seeds: Sequence[int | None]) -> list[np.ndarray | None]:
+        """The observation of each env after ``env_i.reset(seed=seeds[i])``; an env whose seed is
+        None is left alone (None there): a finished or diverged seed's cloth env costs a full
+        reset of the simulation for nothing."""
         self._check_open()
         if len(seeds) != self.n:
             raise ValueError(f"reset: {len(seeds)} seeds for {self.n} envs")
         t = time.perf_counter()
         try:
             if not self.processes:
-                return [env.reset(seed=None if s is None else int(s))[0] for env, s in zip(self._envs, seeds)]
-            for conn, s in zip(self._conns, seeds):
-                conn.send(("reset", None if s is None else int(s)))
-            got = self._gather(range(self.n))
-            return [got[i] for i in range(self.n)]
+                return [None if s is None else env.reset(seed=int(s))[0] for env, s in zip(self._envs, seeds)]
+            wanted = [i for i, s in enumerate(seeds) if s is not None]
+            for i in wanted:
+                self._conns[i].send(("reset", int(seeds[i])))
+            got = self._gather(wanted)
+            return [got.get(i) for i in range(self.n)]
         finally:
             self.seconds += time.perf_counter() - t
 

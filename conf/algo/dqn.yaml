@@ -9,7 +9,8 @@ algo:
   epsilon_start: 1.0
   epsilon_end: 0.05
   epsilon_fraction: 0.5  # of the sample budget, linear decay
-  target_every: 150      # env steps between target copies (one iteration of samples)
+  target_every: null     # env steps between target copies; null = one iteration of samples, M·T
+                         # (150 reacher and handkerchief, 40 t-shirt): a run of I iterations copies I times
   replay: 100000         # global replay size (capped by the run's sample budget)
 learn:
   update_every: step     # `episode` trains DQN under DPN's Algorithm 1 schedule

@@ -123,13 +123,15 @@ class Agent:
         self.env_steps += n
 
     def learn_step(self, memory: Memory) -> float | None:
-        """Classic DQN schedule: one minibatch step per env step once a minibatch is stored."""
-        if len(memory) < self.learn.batch_size:
-            return None
-        batch = memory.sample(self.learn.batch_size, self.gen)
-        loss = float(self.descend(batch, self.teaching_signal(batch)))
-        if not math.isfinite(loss):
-            raise Diverged(f"non-finite loss ({loss}) at gradient step {self.grad_steps}")
+        """Classic DQN schedule: one minibatch step per env step once a minibatch is stored,
+        θ⁻ ← θ every ``algo.target_every`` env steps (also before the first minibatch: a copy
+        that is due is never skipped, so each iteration of M·T samples has its backup error)."""
+        loss = None
+        if len(memory) >= self.learn.batch_size:
+            batch = memory.sample(self.learn.batch_size, self.gen)
+            loss = float(self.descend(batch, self.teaching_signal(batch)))
+            if not math.isfinite(loss):
+                raise Diverged(f"non-finite loss ({loss}) at gradient step {self.grad_steps}")
         if self.env_steps % self.algo.target_every == 0:
             self.backup_errors.append(backup_error(self, self.target, memory.all(newest=self.backup_window)))
             self.sync_target()
