@@ -30,12 +30,25 @@ commands:
   gradcam  Grad-CAM maps      dpnlab gradcam run=<run id | run dir>
   ui       MLflow UI          dpnlab ui [--port 5000] [--uri sqlite:///...]
 
+dpnlab --version: the installed version
 options of the Hydra commands: --cfg job (print the config), --help (Hydra's help), -m/--multirun,
   -v (libraries' log lines on the terminal too; they always go to the job's log file)
 """
 
 # commands that take their own key=value arguments: "module:function(argv) -> exit code"
 PLAIN = {"report": "dpnlab.report:main", "rollout": "dpnlab.rollout:main", "gradcam": "dpnlab.rollout:gradcam_main"}
+
+#: where ``dpnlab demo`` keeps its log (demo.log, .hydra/): named as a demo, not as a training run
+DEMO_DIR = "runs/hydra/${now:%Y-%m-%d}/${now:%H-%M-%S}-demo-${task.name}-${demo.mode}"
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("dpnlab")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
 
 # ---------------------------------------------------------------------------------- dispatch
 _CONF = "pkg://dpnlab_conf"
@@ -50,18 +63,32 @@ def _one_line(text: str) -> str:
     return "; ".join(keep)
 
 
-def preflight(overrides: list[str], multirun: bool = False) -> str | None:
-    """Parse and compose the overrides before Hydra runs, so that a bad override is one line.
+#: at most this many combinations of a sweep's values are composed to tell a bad fixed value
+#: (every combination fails) from a bad swept one (some fail): each costs ~0.1 s
+MAX_COMBINATIONS = 24
+#: config groups: a swept group changes the keys under it (``line``, ``experiment`` and
+#: ``ablation`` change keys anywhere)
+_GROUPS = {"algo": ("algo",), "task": ("task",), "init": ("init",), "line": ("algo", "init"),
+           "experiment": ("",), "ablation": ("",)}
 
-    Sweep overrides (``eta=0.1,1``) are checked with their first value. An unknown option of
-    a config group gets Hydra's message on one line, with the available options.
-    Returns the error line, or None.
+
+def preflight(overrides: list[str], multirun: bool = False) -> str | None:
+    """Parse, compose and validate the overrides before Hydra runs, so that a bad override is one
+    line and nothing (no run dir, no sweep dir, no MLflow run) is made.
+
+    A sweep (``eta=0.1,1``) is composed with its first values and validated as ``train``
+    validates (:func:`dpnlab.config.validate`). Where that fails, further combinations of the
+    swept values are tried (:data:`MAX_COMBINATIONS`): a fixed value that no combination can
+    rescue (``learn.memory=4 eta=1,2``) is the sweep's error; a bad swept value
+    (``eta=1,-1``) is left to its job, which the sweep table lists as invalid. Swept values
+    that cannot be enumerated (an Optuna ``interval(...)``) are left to the sweeper.
+    An unknown option of a config group gets Hydra's message on one line, with the available
+    options. Returns the error line, or None.
     """
-    from hydra import compose, initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
+    import itertools
+
     from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException, MissingConfigException
-    from omegaconf.errors import OmegaConfBaseException
+    from hydra.errors import HydraException
 
     for item in overrides:
         if item.split("=", 1)[0].strip() == "" and "=" in item:
@@ -70,36 +97,92 @@ def preflight(overrides: list[str], multirun: bool = False) -> str | None:
         parsed = OverridesParser.create().parse_overrides(overrides)
     except HydraException as err:
         return _one_line(err) + _quote_hint(overrides)
-    first = []
+    fixed: list[str] = []
+    swept: list[tuple[str, list[str]]] = []
     for o in parsed:
         key = o.get_key_element()
+        if key == "hydra.sweeper.n_trials" and not o.is_sweep_override():
+            n = o.value()
+            if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+                return f"hydra.sweeper.n_trials: must be an integer >= 1, got {o.input_line.split('=', 1)[1]!r}"
         if key.lstrip("+~").startswith(("hydra.", "hydra/")) and key != "hydra.searchpath":
             continue   # launcher/sweeper settings: Hydra checks them itself
-        sweep = multirun and o.is_sweep_override()
-        if sweep:
-            values = next(iter(o.sweep_string_iterator()), None)
-            if values is None:
+        if multirun and o.is_sweep_override():
+            try:
+                values = list(itertools.islice(o.sweep_string_iterator(), MAX_COMBINATIONS))
+            except HydraException:   # interval(...), glob(...): the sweeper's, composed with the default
+                swept.append((key, []))
+                continue
+            if not values:
                 return f"{key}: the sweep {o.input_line.split('=', 1)[1]} has no values"
-            first.append(f"{key}={values}")
+            swept.append((key, [f"{key}={v}" for v in values]))
         else:
-            first.append(o.input_line)
+            fixed.append(o.input_line)
+    choices = [values for _, values in swept if values]
+    combos = itertools.islice(itertools.product(*choices), MAX_COMBINATIONS)
+    first = _check_composed(fixed + list(next(combos)), first=True)
+    if first is None or not swept:
+        return first
+    errors = [first]
+    for combo in combos:   # is it the fixed values? then no combination of the swept ones passes
+        problem = _check_composed(fixed + list(combo), first=False)
+        if problem is None:
+            return None
+        errors.append(problem)
+    swept_keys = [k.lstrip("+~") for k, _ in swept]
+    related = lambda line: any(_under_key(line.split(":", 1)[0], k) for k in swept_keys)
+    if len(set(errors)) == 1 or not any(related(e) for e in errors):
+        return first   # the same error whatever the swept values: a fixed value's
+    return None
+
+
+def _under_key(error_key: str, swept: str) -> bool:
+    """Does a swept key (or config group) decide the key an error names?"""
+    prefixes = _GROUPS.get(swept, (swept,))
+    return any(p == "" or error_key == p or error_key.startswith(p + ".") for p in prefixes)
+
+
+def _check_composed(overrides: list[str], first: bool) -> str | None:
+    """Compose ``overrides`` and validate the result: the error line, or None. ``first``: the
+    first combination, whose composition errors are reported; for later ones a composition
+    error is left to Hydra (it is not what this check looks for)."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException, MissingConfigException
+    from omegaconf.errors import OmegaConfBaseException
+
     GlobalHydra.instance().clear()
     try:
         with initialize_config_module(config_module="dpnlab_conf", version_base=None):
-            cfg = compose("config", overrides=first)
-        problem = _unresolvable(cfg)
-        if problem:
-            return problem
+            cfg = compose("config", overrides=overrides)
+        return _unresolvable(cfg) or _invalid(cfg)
     except MissingConfigException as err:   # unknown group option: one line, with the options
+        if not first:
+            return None
         lines = [ln for ln in str(err).split("Config search path")[0].splitlines() if ln.strip()]
         options = [ln.strip() for ln in lines if ln.startswith(("\t", " "))]
         head = [ln.strip().rstrip(":") for ln in lines if not ln.startswith(("\t", " "))
                 and not ln.startswith(("Config search path", "Set the environment"))]
         return "; ".join(head[:2]) + (f": {', '.join(options)}" if options else "")
     except (HydraException, ValueError, OmegaConfBaseException) as err:   # ValueError: e.g. `algo=1`
-        return _one_line(f"{err}\n{err.__cause__ or ''}")
+        return _one_line(f"{err}\n{err.__cause__ or ''}") if first else None
     finally:
         GlobalHydra.instance().clear()
+
+
+def _invalid(cfg) -> str | None:
+    """What :func:`dpnlab.config.validate` (the job's own check) says of the composed config;
+    None where it needs what only a Hydra job knows (``${hydra:...}``: the job checks it)."""
+    from omegaconf import ListConfig, OmegaConf
+
+    from dpnlab.config import ConfigError, validate
+    seeds = OmegaConf.select(cfg, "seeds", throw_on_missing=False)
+    if seeds is not None and not isinstance(seeds, ListConfig):
+        return f"seeds: must be a list of seeds, e.g. seeds=[0,1,2] (one seed: seed={seeds}), got {seeds!r}"
+    try:
+        validate(cfg)
+    except ConfigError as err:
+        return None if "HydraConfig was not set" in str(err) else str(err)
     return None
 
 
@@ -131,6 +214,7 @@ def _run_hydra(app, argv: list[str], job_name: str) -> int:
     if any(a in ("-v", "--verbose") for a in argv):   # libraries' log lines on the terminal too (dpnlab.logs)
         # first: after an option such as `--cfg job`, Hydra's argparse takes no more overrides
         argv = ["++hydra.job_logging.filters.terminal.everything=true",
+                "++hydra.hydra_logging.filters.terminal.everything=true",
                 *(a for a in argv if a not in ("-v", "--verbose"))]
     flags = [a for a in argv if a in ("--multirun", "-m")]
     if not any(a.startswith("-") and a not in ("--multirun", "-m") for a in argv):
@@ -140,6 +224,11 @@ def _run_hydra(app, argv: list[str], job_name: str) -> int:
             return 2
     flags = [a for a in argv if a in ("--multirun", "-m")]
     rest = [a for a in argv if a not in ("--multirun", "-m")]
+    if not any(a.startswith("hydra/hydra_logging=") for a in rest):
+        # Hydra's own lines (and, in a sweep, everything logged outside its jobs: alembic's
+        # migrations, optuna's storage) as the job logging does it: dpnlab's on the terminal,
+        # all of it in <sweep dir>/multirun.log (conf/hydra/hydra_logging/dpnlab.yaml)
+        rest = ["hydra/hydra_logging=dpnlab", *rest]
     sys.argv = [f"dpnlab {job_name}", *flags, f"hydra.job.name={job_name}", *rest]
     SweepSummary.sweep_dir = None
     try:
@@ -186,6 +275,9 @@ def _main(argv: list[str]) -> int:
     if argv[0] in ("-h", "--help", "help"):
         print(USAGE)
         return 0
+    if argv[0] in ("-V", "--version"):
+        print(f"dpnlab {_version()}")
+        return 0
     cmd, rest = argv[0], argv[1:]
     if cmd == "train":
         return _run_hydra(train_app, rest, "train")
@@ -195,6 +287,8 @@ def _main(argv: list[str]) -> int:
         return code or (1 if SweepSummary.failed else 0)
     if cmd == "demo":   # `mode=human` and `out=FILE` are short for demo.mode / demo.out
         rest = [f"demo.{a}" if a.split("=", 1)[0] in ("mode", "out") else a for a in rest]
+        if not any(a.split("=", 1)[0] == "hydra.run.dir" for a in rest):   # its log, not a run's dir
+            rest = [*rest, f"hydra.run.dir={DEMO_DIR}"]
         return _run_hydra(demo_app, rest, "demo")
     if cmd == "ui":
         from dpnlab.commands.ui import ui

@@ -7,14 +7,21 @@ job's log file (``<output dir>/<job name>.log``) and puts :class:`TerminalFilter
 console handler; :class:`CaptureWarnings` (a Hydra callback) turns ``warnings.warn`` into
 log records of ``py.warnings``, so that they land in the file too.
 
-``dpnlab train -v`` (``++hydra.job_logging.filters.terminal.everything=true``) or Hydra's own
-``hydra.verbose=true`` / ``hydra.verbose=[mlflow]`` show the libraries' lines again.
+Outside a job, Hydra's own logging config applies (``conf/hydra/hydra_logging/dpnlab.yaml``,
+which the dpnlab command selects): the same filter on the terminal, and in a sweep every record
+of the sweep itself (its parent run on a fresh store: alembic's migrations; optuna's storage)
+in ``<sweep dir>/multirun.log`` (:class:`MultirunLogFile`).
+
+``dpnlab train -v`` (``++hydra.job_logging.filters.terminal.everything=true``, and the same for
+``hydra_logging``) or Hydra's own ``hydra.verbose=true`` / ``hydra.verbose=[mlflow]`` show the
+libraries' lines again.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
@@ -47,6 +54,38 @@ class TerminalFilter(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         return self.everything or _under(record.name, self.prefixes)
+
+
+class MultirunLogFile(logging.Handler):
+    """Hydra logging's file handler: in a multirun (``mode`` MULTIRUN) every record goes to
+    ``filename`` (``<sweep dir>/multirun.log``), opened at the first record, its folder made
+    then (the sweep's first lines come before Hydra makes the sweep dir). In a single run
+    (``mode`` RUN) records are dropped: only Hydra's own few lines come before the job, and the
+    job's log file takes everything from its start on (a file here would be a dir of its own)."""
+
+    def __init__(self, filename: str, mode: Any = "MULTIRUN"):
+        super().__init__()
+        self.filename = str(filename)
+        self.multirun = str(getattr(mode, "name", mode)).upper().endswith("MULTIRUN")
+        self._file: logging.FileHandler | None = None
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if not self.multirun:
+            return
+        try:
+            if self._file is None:
+                Path(self.filename).parent.mkdir(parents=True, exist_ok=True)
+                self._file = logging.FileHandler(self.filename, encoding="utf-8")
+            self._file.setFormatter(self.formatter)
+            self._file.emit(record)
+        except Exception:
+            self.handleError(record)
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        super().close()
 
 
 class CaptureWarnings(Callback):
