@@ -271,6 +271,138 @@ def test_report_by_splits_groups_and_lines_share_colour_by_algo():
     assert (lines["ddpn+demo (n=1)"].get_linestyle(), lines["ddpn (n=3)"].get_linestyle()) == ("-", "--")
 
 
+# ---------------------------------------------------------------------------------- issue 15 item 3
+def _frames(rows: list[dict], hist: dict[str, dict[str, list[tuple[int, float]]]]) -> tuple:
+    """Hand-built (runs, metrics): ``hist[run_id][key] = [(step, value), ...]``."""
+    base = {"task": "reacher", "n_dof": 5.0, "algo": "ddpn", "init": "none", "eta": 1.0, "state": "finished",
+            "note": None, "seed": 0.0}
+    runs = pd.DataFrame([base | r for r in rows])
+    metrics = pd.DataFrame([(rid, key, step, value) for rid, keys in hist.items() for key, pts in keys.items()
+                            for step, value in pts], columns=["run_id", "key", "step", "value"])
+    return runs, metrics
+
+
+def test_curves_align_on_the_iteration_and_flag_points_with_fewer_seeds():
+    """(a) Runs whose samples per iteration differ (cloth episodes cut short) share one point
+    per iteration; a seed resumed for a 4th iteration gives a point of 1 seed, flagged, and the
+    final values stay at the common last iteration (3)."""
+    from dpnlab.report_data import seed_curve
+    runs, metrics = _frames([{"run_id": r, "seed": float(k)} for k, r in enumerate("abc")],
+                            {"a": {"train/avg_reward": [(150, -1.0), (300, -0.5), (450, -0.3)]},
+                             "b": {"train/avg_reward": [(140, -0.8), (290, -0.7), (420, -0.1)]},
+                             "c": {"train/avg_reward": [(150, -0.9), (300, -0.6), (450, -0.2), (600, 5.0)]}})
+    curve = seed_curve(metrics, "train/avg_reward", ["a", "b", "c"])
+    assert curve["iteration"].tolist() == [1, 2, 3, 4] and curve["n"].tolist() == [3, 3, 3, 1]
+    assert curve["step"].tolist() == pytest.approx([440 / 3, 890 / 3, 440, 600])
+    assert curve["mean"].tolist() == pytest.approx([-0.9, -0.6, -0.2, 5.0])
+    assert curve["full"].tolist() == [True, True, True, False]
+    s = summarize(runs, metrics, threshold=-0.25)
+    assert (s.loc[0, "iterations"], s.loc[0, "iterations_max"]) == (3, 4)
+    assert s.loc[0, "final_train_mean"] == pytest.approx(-0.2)        # iteration 3, not c's 5.0
+    assert s.loc[0, "samples"] == pytest.approx(440)
+    assert s.loc[0, "train_auc_mean"] == pytest.approx(np.mean([-1.8 / 3, -1.6 / 3, -1.7 / 3]))
+    assert s.loc[0, "samples_to_threshold"] == pytest.approx(440)     # the 1-seed point (5.0) does not count
+    ax = draw_curves(runs, metrics).get_axes()[0]
+    assert _labels(ax)[0] == "ddpn (n=3), 1 point(s) with fewer seeds: ○"
+    from matplotlib.collections import PathCollection
+    hollow = [c for c in ax.collections if isinstance(c, PathCollection)]
+    assert len(hollow) == 1 and list(hollow[0].get_offsets()[0]) == [600, 5.0]
+
+
+def test_groups_split_on_every_param_that_differs_and_say_so():
+    """(b) Runs of one algo × init × η with different budgets are separate groups (variant),
+    with a warning naming the keys; seed/threads/tracking params and a param an older run
+    lacks do not split."""
+    from dpnlab.report_data import prepare
+    p = lambda it, u, threads, zp: {"params.iterations": it, "params.learn.epochs": u, "params.threads": threads,
+                                    "params.tracking.uri": f"sqlite:///{threads}", "params.task.zero_pose": zp}
+    rows = [{"run_id": "a", **p("16", "3", "1", "+y")}, {"run_id": "b", "seed": 1.0, **p("16", "3", "2", None)},
+            {"run_id": "c", **p("6", "10", "1", "+y")}, {"run_id": "d", "algo": "dqn", **p("16", "3", "1", "+y")}]
+    values = dict(zip("abcd", (-1.0, -0.5, 0.0, -2.0)))
+    runs, metrics = _frames(rows, {r: {"train/avg_reward": [(150, v)]} for r, v in values.items()})
+    prepared, warnings = prepare(runs)
+    assert prepared["variant"].tolist() == ["iterations=16, learn.epochs=3", "iterations=16, learn.epochs=3",
+                                            "iterations=6, learn.epochs=10", "iterations=16, learn.epochs=3"]
+    assert len(warnings) == 1 and "iterations (16, 6)" in warnings[0] and "learn.epochs (10, 3)" in warnings[0]
+    s = summarize(prepared, metrics)
+    got = {(r.algo, r.variant): (r.seeds, r.final_train_mean, r.epochs) for r in s.itertuples()}
+    assert got == {("ddpn", "iterations=16, learn.epochs=3"): (2, -0.75, 3.0),
+                   ("ddpn", "iterations=6, learn.epochs=10"): (1, 0.0, 10.0),
+                   ("dqn", "iterations=16, learn.epochs=3"): (1, -2.0, 3.0)}
+    labels = _labels(draw_curves(prepared, metrics).get_axes()[0])
+    assert labels == ["ddpn [iterations=16, learn.epochs=3] (n=2)", "ddpn [iterations=6, learn.epochs=10] (n=1)",
+                      "dqn [iterations=16, learn.epochs=3] (n=1)"]
+    same, none = prepare(runs[runs["run_id"].isin(["a", "b"])])
+    assert set(same["variant"]) == {""} and none == []
+
+
+def test_two_finished_runs_of_one_seed_count_once_latest_kept():
+    """(c) The latest finished run of a (config, seed) is kept, the older is a `duplicate`."""
+    from dpnlab.report_data import prepare
+    runs, metrics = _frames([{"run_id": "old", "end_time": 100}, {"run_id": "new", "end_time": 200},
+                             {"run_id": "s1", "seed": 1.0, "end_time": 50},
+                             {"run_id": "bad", "state": "failed", "end_time": 300}],
+                            {"old": {"train/avg_reward": [(150, -9.0)]}, "new": {"train/avg_reward": [(150, -1.0)]},
+                             "s1": {"train/avg_reward": [(150, -0.5)]}, "bad": {"train/avg_reward": [(150, 7.0)]}})
+    prepared, warnings = prepare(runs.iloc[[1, 0, 2, 3]])          # row order does not decide: end_time does
+    assert dict(zip(prepared["run_id"], prepared["state"])) == {"old": "duplicate", "new": "finished",
+                                                                 "s1": "finished", "bad": "failed"}
+    assert len(warnings) == 1 and "ddpn seed 0" in warnings[0] and "latest" in warnings[0]
+    s = summarize(prepared, metrics)
+    assert (s.loc[0, "seeds"], s.loc[0, "duplicate"], s.loc[0, "failed"], s.loc[0, "runs"]) == (2, 1, 1, 4)
+    assert s.loc[0, "final_train_mean"] == pytest.approx(-0.75)
+
+
+def test_state_is_the_runs_end_a_resumed_divergence_that_finished_is_finished():
+    """(d) The `diverged` tag stays on a run that was resumed to FINISHED; its state is finished."""
+    from types import SimpleNamespace as NS
+    state = lambda mlflow_status, **tags: report._state(NS(info=NS(status=mlflow_status), data=NS(tags=tags)))
+    assert state("FINISHED", diverged="loss is nan", diverged_iteration="3", status="finished") == "finished"
+    assert state("FAILED", diverged="loss is nan", status="diverged") == "diverged"
+    assert state("FAILED", diverged="loss is nan") == "diverged"
+    assert state("RUNNING", diverged="loss is nan", status="running") == "running"      # being resumed
+    assert state("KILLED", diverged="loss is nan", status="killed") == "killed"        # resumed, then killed
+    assert state("FAILED", status="failed") == "failed" and state("FINISHED") == "finished"
+
+
+def test_bellman_iterations_numbered_by_iteration_not_by_count():
+    """(e) An iteration that logged no Bellman error keeps its number (2 here is missing)."""
+    runs, metrics = _frames([{"run_id": "a"}, {"run_id": "b", "seed": 1.0}],
+                            {r: {"train/avg_reward": [(150, 0.0), (300, 0.0), (450, 0.0)],
+                                 "bellman_error": [(150, 1.0 + k), (450, 3.0 + k)]} for k, r in enumerate("ab")})
+    ax = draw_bellman(runs, metrics).get_axes()[0]
+    line = ax.get_lines()[0]
+    assert list(line.get_xdata()) == [1, 3] and list(line.get_ydata()) == pytest.approx([1.5, 3.5])
+    assert summarize(runs, metrics).loc[0, "bellman_mean"] == pytest.approx(2.5)
+
+
+# ---------------------------------------------------------------------------------- issue 15 item 4
+def test_outcome_metrics_summarised_and_drawn_where_logged_nan_where_not():
+    two = lambda a, b: [(150, a), (300, b)]
+    hist = {r: {"train/avg_reward": two(-1.0, end), "train/final_distance": two(0.4 + k / 10, d),
+                "eval/final_distance": two(0.5, ed), "train/success": two(0.0, ok), "eval/success": [(300, eok)]}
+            for k, (r, end, d, ed, ok, eok) in enumerate([("a", -0.5, 0.1, 0.2, 0.6, 1.0),
+                                                           ("b", -0.7, 0.3, 0.4, 0.2, 0.0)])}
+    hist["h"] = {"train/avg_reward": [(150, 0.3)]}
+    runs, metrics = _frames([{"run_id": "a"}, {"run_id": "b", "seed": 1.0},
+                             {"run_id": "h", "task": "handkerchief", "n_dof": math.nan}], hist)
+    s = summarize(runs, metrics)
+    reacher, cloth = _row(s, task="reacher"), _row(s, task="handkerchief")
+    assert reacher["outcome"] == "final_distance"
+    assert reacher["outcome_train_mean"] == pytest.approx(0.2) and reacher["outcome_eval_mean"] == pytest.approx(0.3)
+    assert reacher["success_train_mean"] == pytest.approx(0.4) and reacher["success_eval_mean"] == pytest.approx(0.5)
+    assert reacher["outcome_train_ci_low"] <= 0.2 <= reacher["outcome_train_ci_high"]
+    assert cloth["outcome"] == "flipped"
+    assert math.isnan(cloth["outcome_train_mean"]) and math.isnan(cloth["success_eval_mean"])
+    fig = draw_curves(runs, metrics)
+    titles = [ax.get_title() for ax in fig.get_axes()]
+    assert len(titles) == 8 and "reacher 5-DOF — train final_distance" in titles       # 4 rows x 2 panels
+    ax = next(a for a in fig.get_axes() if a.get_title() == "reacher 5-DOF — greedy eval final_distance")
+    assert list(ax.get_lines()[0].get_ydata()) == pytest.approx([0.5, 0.3])
+    cloth_ax = next(a for a in fig.get_axes() if a.get_title() == "handkerchief — train final_distance")
+    assert not cloth_ax.get_lines()                                    # not the handkerchief's measure
+
+
 # ---------------------------------------------------------------------------------- CLI errors
 BAD = [
     (["report.bogus=1"], "report.bogus"),
@@ -283,7 +415,21 @@ BAD = [
     (["report.filter=params.seed = '77'"], "no runs selected"),
     (["report.experiment=other", "report.filter=params.algo.name = 'ddpn'"], "no runs selected"),
     (["report.sweep=no-such-sweep"], "no runs selected"),
+    (["report.out=/proc/x"], "report.out"),
 ]
+
+
+def test_report_out_an_existing_file_is_one_line_exit_2(store, tmp_path, monkeypatch, capsys):
+    """Issue 18: report.out naming a file (not a folder) or a place no folder can be made."""
+    monkeypatch.chdir(tmp_path)
+    before = run_count(store["tmp"] / "mlflow.db")
+    target = tmp_path / "taken"
+    target.write_text("keep")
+    for out in (target, target / "sub"):
+        assert report.main([f"tracking.uri={store['uri']}", f"report.out={out}"]) == 2
+        lines = error_lines(capsys.readouterr().err)
+        assert len(lines) == 1 and lines[0].startswith("dpnlab: error: report.out: "), lines
+    assert target.read_text() == "keep" and run_count(store["tmp"] / "mlflow.db") == before
 
 
 @pytest.mark.parametrize("args, key", BAD)
