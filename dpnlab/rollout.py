@@ -117,6 +117,7 @@ def load_run(target: str, uri: str | None = None) -> Loaded:
     from dpnlab.commands.train import resolve_resume
     from dpnlab.tracking import default_uri, sqlite_path
 
+    _refuse_group(Path(target))
     ask = Config()
     ask.resume, ask.tracking.uri = target, uri
     try:
@@ -144,6 +145,21 @@ def load_run(target: str, uri: str | None = None) -> Loaded:
     except Exception:
         raise InputError(f"run: no MLflow run {run_id} in {uri} (give its store with tracking.uri=)") from None
     return Loaded(cfg, state, run_dir, run_id, uri)
+
+
+def _refuse_group(path: Path) -> None:
+    """A group job's dir (``seeds=[...]``: ``group.json`` and one ``seed<s>/`` per seed) holds no
+    checkpoint of its own: name the seeds' dirs it holds, one of which is the run to show."""
+    if not path.is_dir() or (path / "checkpoint.pt").is_file():
+        return
+    try:
+        dirs = [str(d) for d in json.loads((path / "group.json").read_text())["dirs"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        dirs = [d.name for d in path.glob("seed*") if d.is_dir() and d.name[4:].isdigit()]
+    dirs = sorted(dirs, key=lambda d: (len(d), d))
+    if dirs:
+        raise InputError(f"run: {path} is a group of seeds, one run per seed dir ({', '.join(d + '/' for d in dirs)}): "
+                         f"give one, e.g. run={path / dirs[0]}")
 
 
 def build_agent(cfg: Config, state: dict):

@@ -62,15 +62,26 @@ def report_sweep(sweep_dir: Path, interrupted: bool = False) -> list[dict]:
             for job in [started, *sorted(job_dir.glob(f"seed*/{JOB}"))]:
                 if job.is_file():
                     _mark_killed(json.loads(job.read_text()))
-        if "algo" not in row:
-            job_cfg = OmegaConf.load(job_dir / ".hydra" / "config.yaml")
-            row |= {"algo": job_cfg.algo.name, "eta": job_cfg.eta, "seed": job_cfg.seed}
+        job_cfg = _job_config(job_dir)
+        if "algo" not in row and job_cfg is not None:
+            row |= {k: _select(job_cfg, key) for k, key in (("algo", "algo.name"), ("eta", "eta"), ("seed", "seed"))}
+        seeds = _select(job_cfg, "seeds") if job_cfg is not None else None
+        if seeds:   # a group job: its seeds, as a finished group's summary names them (not `seed`'s 0)
+            row["seed"] = ",".join(map(str, seeds))
         rows.append({"job": job_dir.name.split("-")[0], **row})
     console.print_sweep_summary(rows)
     SweepSummary.failed = sum(r.get("status") != "finished" for r in rows)
     finish_parent(sweep_dir, rows, interrupted)
     console.console.print(f"sweep dir: {sweep_dir}")
     return rows
+
+
+def _job_config(job_dir: Path) -> DictConfig | None:
+    """The job's composed config (``.hydra/config.yaml``), or None when it cannot be read."""
+    try:
+        return OmegaConf.load(job_dir / ".hydra" / "config.yaml")
+    except Exception:
+        return None
 
 
 def _select(config: DictConfig, key: str) -> Any:
