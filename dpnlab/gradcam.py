@@ -1,4 +1,5 @@
-"""Grad-CAM heat maps of the chosen actions (the paper's Fig. 12), on the net's last conv layer.
+"""Grad-CAM heat maps of the chosen actions (the paper's Fig. 12), on the net's last conv layer's
+rectified feature maps (:func:`cam_layer`).
 
 The maths half of ``dpnlab gradcam`` (the command lives in :mod:`dpnlab.rollout`): importing the
 ``grad-cam`` package without torchvision, the target that explains an action, the maps and their
@@ -86,12 +87,31 @@ def import_gradcam():
 
 
 def last_conv(net):
-    """The net's last ``Conv2d`` (the Nature torso's 64×3×3/1): the Grad-CAM target layer."""
+    """The net's last ``Conv2d`` (the Nature torso's 64×3×3/1)."""
     import torch
     convs = [m for m in net.modules() if isinstance(m, torch.nn.Conv2d)]
     if not convs:
         raise InputError("gradcam: the net has no convolution layer")
     return convs[-1]
+
+
+def cam_layer(net):
+    """The Grad-CAM target layer: the rectified feature maps of the last conv layer, i.e. the
+    ``ReLU`` module that follows the last ``Conv2d`` (Selvaraju et al.: the maps A^k are the
+    last conv layer's activations, after its non-linearity; the Nature torso is
+    ``Conv2d, ReLU, ..., Conv2d, ReLU, Flatten``). Hooking the ``Conv2d`` itself would weigh
+    the pre-activations, negative parts included, with gradients that ignore the ReLU's gate.
+    A net whose last conv is not followed by a ``ReLU`` module (a functional activation) falls
+    back to the conv."""
+    import torch
+    conv = last_conv(net)
+    modules = list(net.modules())
+    after = modules[modules.index(conv) + 1:]
+    if after and isinstance(after[0], torch.nn.ReLU):
+        if after[0].inplace:   # an in-place ReLU overwrites the conv output the hooks hold
+            raise InputError("gradcam: the ReLU after the last conv layer is in-place; Grad-CAM needs its output")
+        return after[0]
+    return conv
 
 
 class ActionMargin:
@@ -115,8 +135,8 @@ class ActionMargin:
 def gradcam_maps(net, observations: Sequence[np.ndarray], actions: Sequence[int],
                  target: str = DEFAULT_TARGET) -> np.ndarray:
     """Grad-CAM of ``actions[k]`` on ``observations[k]`` (uint8 HxWxC), one backward pass for
-    all: (K, H, W) float32 in [0, 1], at the observation's size. ``target="action"``: the action's
-    output (``ClassifierOutputTarget(a)``); ``"margin"``: :class:`ActionMargin`.
+    all: (K, H, W) float32 in [0, 1], at the observation's size, on :func:`cam_layer`'s maps.
+    ``target="action"``: the action's output (``ClassifierOutputTarget(a)``); ``"margin"``: :class:`ActionMargin`.
 
     pytorch_grad_cam reads the input as NCHW (it sizes the maps from the last two dims), while
     our nets take uint8 NHWC and scale it themselves (:class:`dpnlab.nets.NatureTorso`). A thin
@@ -136,7 +156,7 @@ def gradcam_maps(net, observations: Sequence[np.ndarray], actions: Sequence[int]
 
     device = next(net.parameters()).device
     x = torch.from_numpy(np.stack([np.asarray(o) for o in observations])).permute(0, 3, 1, 2).float().to(device)
-    with GradCAM(model=NHWC(net), target_layers=[last_conv(net)]) as cam:
+    with GradCAM(model=NHWC(net), target_layers=[cam_layer(net)]) as cam:
         make = Target if target == "action" else ActionMargin
         maps = cam(input_tensor=x, targets=[make(int(a)) for a in actions])
     return np.asarray(maps, dtype=np.float32)

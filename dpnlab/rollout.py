@@ -33,6 +33,7 @@ from dpnlab.gradcam import (  # noqa: F401  (import_gradcam: the tests reach it 
     DEFAULT_TARGET,
     TARGETS,
     InputError,
+    cam_layer,
     gradcam_maps,
     import_gradcam,
     last_conv,
@@ -390,5 +391,5 @@ def main(argv: list[str]) -> int:
 def gradcam_main(argv: list[str]) -> int:
     """``dpnlab gradcam run=... [target=margin|action] [tracking.uri=] [seed=] [out=] [frames=12]
     [threads=] [device=]``: one overlay PNG per step at the observation's size, a grid of ``frames`` of
-    them, the maps (npz). The layer is the net's last conv (:func:`last_conv`)."""
+    them, the maps (npz). The layer is the net's last conv, after its ReLU (:func:`cam_layer`)."""
     return _command(argv, _gradcam, GRADCAM_KEYS)

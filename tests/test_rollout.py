@@ -257,3 +257,68 @@ def test_bad_run_through_the_console_script(trained):
     proc = run_cli(["gradcam", "run=nowhere"], cwd=trained.cwd)
     assert proc.returncode == 2, proc.stderr
     assert error_lines(proc.stderr) == ["dpnlab: error: run: no checkpoint at nowhere"]
+
+
+# ------------------------------------------------------------------------------- Grad-CAM by hand
+class _TinyNet:
+    """conv 1→3 (3×3, padding 1: maps at the input's size, so no resize) → ReLU → linear → 4
+    outputs; takes uint8 NHWC like the real nets and scales it itself."""
+
+    @staticmethod
+    def make():
+        import torch
+        from torch import nn
+
+        class Tiny(nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.features = nn.Sequential(nn.Conv2d(1, 3, 3, padding=1), nn.ReLU(), nn.Flatten())
+                self.out = nn.Linear(3 * 6 * 6, 4)
+
+            def forward(self, obs):
+                return self.out(self.features(obs.permute(0, 3, 1, 2).float() / 255.0))
+
+        torch.manual_seed(0)
+        net = Tiny()
+        with torch.no_grad():
+            net.features[0].bias.copy_(torch.tensor([-0.3, 0.1, -0.1]))   # some pre-activations < 0
+        return net
+
+
+def _hand_gradcam(net, obs, action: int, rectified: bool = True) -> np.ndarray:
+    """Grad-CAM written out: A^k the feature maps (after the ReLU, or before it), y the action's
+    output, α_k = mean over the map of ∂y/∂A^k, L = ReLU(Σ_k α_k A^k), scaled to [0, 1]
+    (pytorch_grad_cam's min-max scaling, with its 1e-7)."""
+    import torch
+    x = torch.from_numpy(obs[None]).permute(0, 3, 1, 2).float() / 255.0
+    z = net.features[0](x)
+    a = torch.relu(z) if rectified else z
+    a.retain_grad()
+    y = net.out((torch.relu(a) if not rectified else a).flatten(1))[0, action]
+    y.backward()
+    alpha = a.grad[0].mean(dim=(1, 2))
+    cam = torch.relu((alpha[:, None, None] * a[0]).sum(0)).detach().numpy()
+    for _ in range(2):   # pytorch_grad_cam scales per layer, then the layers' mean again
+        cam = cam - cam.min()
+        cam = cam / (1e-7 + cam.max())
+    return cam
+
+
+def test_gradcam_map_is_the_hand_computed_one_on_the_rectified_maps():
+    """Grad-CAM's A^k are the last conv layer's rectified maps: the map of a tiny net equals the
+    one computed by hand from ReLU(conv(x)), and not the one from the pre-activations."""
+    from dpnlab.gradcam import cam_layer, gradcam_maps
+    net = _TinyNet.make()
+    assert cam_layer(net) is net.features[1]
+    obs = np.random.default_rng(0).integers(0, 256, size=(6, 6, 1), dtype=np.uint8)
+    for action in range(4):
+        want = _hand_gradcam(net, obs, action)
+        pre = _hand_gradcam(net, obs, action, rectified=False)
+        got = gradcam_maps(net, [obs], [action], target="action")[0]
+        assert got.shape == (6, 6)
+        np.testing.assert_allclose(got, want, atol=1e-5)
+        if np.abs(pre - want).max() > 1e-3:   # the pre-ReLU map is another map (what was hooked before)
+            assert np.abs(got - pre).max() > 1e-3
+    differs = [np.abs(_hand_gradcam(net, obs, a) - _hand_gradcam(net, obs, a, rectified=False)).max() > 1e-3
+               for a in range(4)]
+    assert any(differs), "the tiny net does not tell rectified from pre-activation maps"
