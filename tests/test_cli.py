@@ -211,3 +211,47 @@ def test_console_script_demo_of_other_action_count(tmp_path, demo_files):
     path = demo_files / "d3.npz"
     proc = run_cli(["train", *SMOKE, "init=demo", f"init.demo_file={path}"], cwd=tmp_path)
     assert_input_error(proc, tmp_path, str(path), "15 actions")
+
+
+# ------------------------------------------------------------------------- issue 18: checked before Hydra starts
+@pytest.mark.parametrize("args, needles", [
+    (["train", *SMOKE, "seeds=3"], ["seeds", "seeds=[0,1,2]", "seed=3"]),                     # was a TypeError
+    (["sweep", *SMOKE, "learn.memory=4", "eta=1,2"], ["learn.memory", "learn.batch_size"]),   # every job invalid
+    (["sweep", *SMOKE, "learn.memory=4", "algo=dpn,ddpn"], ["learn.memory"]),                 # a group swept
+    (["sweep", *SMOKE, "learn.memory=4", "eta=interval(0.1,1)"], ["learn.memory"]),           # not enumerable
+    (["sweep", "experiment=tune_eta", "hydra.sweeper.n_trials=0"], ["hydra.sweeper.n_trials", ">= 1"]),
+    (["sweep", "experiment=tune_eta", "hydra.sweeper.n_trials=-2"], ["hydra.sweeper.n_trials"]),
+])
+def test_bad_fixed_value_is_one_line_before_any_dir(tmp_path, capsys, args, needles):
+    """A fixed value that no job can run with is the command's error: one line naming the key,
+    exit 2, and no sweep dir, run dir or MLflow store (was: every job run as "invalid", exit 1,
+    a sweep dir left behind)."""
+    proc = run_inproc(args, tmp_path, capsys)
+    assert_input_error(proc, tmp_path, *needles)
+    assert not (tmp_path / "runs").exists() and not list(tmp_path.rglob(".hydra"))
+
+
+def test_preflight_leaves_a_bad_swept_value_to_its_job():
+    """A swept value that only some jobs have (eta=1,-1) is not the sweep's error: the bad job is
+    listed as invalid in the table (tests/test_report.py), the others run."""
+    from dpnlab.cli import preflight
+    assert preflight([*SMOKE, "eta=1,-1"], multirun=True) is None
+    assert preflight([*SMOKE, "eta=0,-1"], multirun=True) is None   # each job's own bad value
+    assert preflight([*SMOKE, "learn.memory=10", "learn.batch_size=8,16"], multirun=True) is None
+    assert "learn.memory" in preflight([*SMOKE, "learn.memory=4", "seed=0,1"], multirun=True)
+    assert preflight([*SMOKE, "threads=${hydra:launcher.cpus_per_task}"]) is None   # only the job knows
+
+
+def test_version(tmp_path, capsys):
+    from importlib.metadata import version
+    proc = run_inproc(["--version"], tmp_path, capsys)
+    assert proc.returncode == 0 and proc.stdout.strip() == f"dpnlab {version('dpnlab')}"
+    assert not (tmp_path / "runs").exists()
+
+
+def test_demo_log_dir_is_named_as_a_demo(demo_files):
+    """`dpnlab demo` keeps its log in a dir named after the demo, not `<time>-reacher-ddpn-s0`
+    (the name of a training run's dir)."""
+    dirs = [p for p in (demo_files / "runs" / "hydra").glob("*/*") if p.is_dir()]
+    assert dirs and all(d.name.endswith("-demo-reacher-scripted") for d in dirs), [d.name for d in dirs]
+    assert all((d / "demo.log").is_file() and not list(d.rglob("checkpoint.pt")) for d in dirs)
