@@ -2,12 +2,19 @@
 # Paper Fig. 11: folding a t-shirt (Table 3, Algorithm 3's reward), Dueling DPN vs Dueling
 # DQN with and without prior-policy initialisation, supervised and random reference lines.
 #   dpnlab sweep experiment=fig11_tshirt
+# Table 3 as printed (U=30, 80 demonstrations + 120 samples); 5 seeds (paper: 3 runs), two
+# jobs at a time with one torch thread each (time on 2 CPU cores: see the README's Results).
 defaults:
   - override /task: tshirt
+  - override /hydra/launcher: joblib
+note: "fig11_tshirt: Table 3 as printed (U=30, 80 demos + 120 samples), 5 seeds (paper: 3 runs)"
+threads: 1
 tracking:
   experiment: fig11_tshirt
-seeds: [0, 1, 2]   # trained together in one process per job (dpnlab.group)
+seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.group)
 hydra:
+  launcher:
+    n_jobs: 2
   sweeper:
     params:
       line: ddpn,ddpn_demo,dueling_dqn,dueling_dqn_demo,dueling_dqn_episode,dueling_dqn_episode_demo,supervised,random
