@@ -322,3 +322,23 @@ def test_gradcam_map_is_the_hand_computed_one_on_the_rectified_maps():
     differs = [np.abs(_hand_gradcam(net, obs, a) - _hand_gradcam(net, obs, a, rectified=False)).max() > 1e-3
                for a in range(4)]
     assert any(differs), "the tiny net does not tell rectified from pre-activation maps"
+
+
+@pytest.mark.parametrize("command", ["rollout", "gradcam"])
+def test_group_dir_names_its_seed_dirs(tmp_path, monkeypatch, capsys, command):
+    """``run=<group dir>`` (a ``seeds=[...]`` job: group.json, seed<s>/ per seed) is one line
+    naming the seed dirs it holds, exit 2, nothing written."""
+    from dpnlab import rollout
+    group = tmp_path / "g"
+    for s in (2, 10):
+        (group / f"seed{s}").mkdir(parents=True)
+    (group / "group.json").write_text(json.dumps({"group": "abc", "seeds": [2, 10], "dirs": ["seed2", "seed10"]}))
+    before = snapshot(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    code = (rollout.main if command == "rollout" else rollout.gradcam_main)([f"run={group}"])
+    lines = error_lines(capsys.readouterr().err)
+    assert code == 2 and len(lines) == 1, lines
+    assert lines[0].startswith("dpnlab: error: run: ") and "seed2/, seed10/" in lines[0], lines[0]
+    assert f"run={group / 'seed2'}" in lines[0]
+    assert snapshot(tmp_path) == before
