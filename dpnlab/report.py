@@ -229,11 +229,12 @@ def split_by(runs: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
     return prepare(runs, keys)[0]
 
 
-def prepare(runs: pd.DataFrame, keys: list[str] | None = None) -> tuple[pd.DataFrame, list[str]]:
+def prepare(runs: pd.DataFrame, keys: list[str] | None = None,
+            dedupe_keys: list[str] | None = None) -> tuple[pd.DataFrame, list[str]]:
     """:func:`dpnlab.report_data.prepare` with a bad ``report.by`` key as a ConfigError."""
     from dpnlab import report_data
     try:
-        return report_data.prepare(runs, keys or [])
+        return report_data.prepare(runs, keys or [], dedupe_keys)
     except ValueError as err:
         raise ConfigError(str(err)) from None
 
@@ -349,7 +350,7 @@ def _print_summary(summary: pd.DataFrame) -> None:
                                         rows, cols))
 
 
-def collect(opts: Options) -> tuple[Any, pd.DataFrame, pd.DataFrame, list[str]]:
+def collect(opts: Options, dedupe_keys: list[str] | None = None) -> tuple[Any, pd.DataFrame, pd.DataFrame, list[str]]:
     """Store, selection, the two tables, grouped (:func:`prepare`): (client, runs, metrics,
     warnings). Every problem of the user's input is a ConfigError, raised before anything is
     written."""
@@ -361,7 +362,7 @@ def collect(opts: Options) -> tuple[Any, pd.DataFrame, pd.DataFrame, list[str]]:
         raise ConfigError(f"no runs selected ({', '.join(f'{k}={v}' for k, v in selection_text(opts).items() if v)}"
                           f" in {opts.uri})")
     runs, metrics = load(client, selected)
-    runs, warnings = prepare(runs, opts.report.by or [])
+    runs, warnings = prepare(runs, opts.report.by or [], dedupe_keys)
     return client, runs, metrics, warnings
 
 

@@ -1,0 +1,317 @@
+"""The paper's claims as data, and the rules that give each its verdict (issue 15 item 5).
+
+A claim is one row of :data:`CLAIMS`: which figure, the lines it compares (``a`` against ``b``,
+each an (algo, init) pair, ``*`` = any), the summary statistic it is judged on (the paper's own
+metric for that figure), the rule, and the direction the paper reports. The rules are pure
+functions on the report's summary DataFrame (:func:`dpnlab.report_data.summarize` with the
+experiment as a group key), so they are tested without MLflow; :mod:`dpnlab.commands.claims`
+reads the store and writes ``claims.md`` / ``claims.csv``.
+
+Every claim is judged once per *context* found in the summary (by default: experiment, task,
+n_dof, variant, i.e. one budget), and a context counts only when it holds at least one line of
+``a`` and one of ``b``; a claim that no context fits gets one "not measured" row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import pandas as pd
+
+Line = tuple[str, str]                                 # (algo, init); "*" matches any
+DPNS: tuple[Line, ...] = (("ddpn", "none"), ("dpn", "none"))
+DQNS: tuple[Line, ...] = (("dueling_dqn", "none"), ("dqn", "none"))
+CONTEXT = ("experiment", "task", "n_dof", "variant")   # one budget of one experiment
+LARGE_ETA = 10.0                                       # "very large η" (the paper's grid ends at 20)
+ETA_RANGE = (0.01, 0.3)                                # "in a suitable range, i.e. [0.01, 0.3]"
+STATS = {"final_train": "train/avg_reward, final (at the common last iteration)",
+         "train_auc": "train/avg_reward, mean over iterations (area under the learning curve)",
+         "bellman": "bellman_error, mean over iterations 1-15"}
+BESIDE = ("final_train", "final_eval", "outcome_train", "success_train")   # shown, never judged on
+
+RULES_TEXT = {
+    "compare": "A vs B on the claim's statistic, per pair of lines (a in A, b in B): **above** when a's 95 % "
+               "interval lies wholly above b's (a.ci_low > b.ci_high), **below** when wholly below, **level** when "
+               "they overlap; **too few seeds** when a line has fewer than 2 finished seeds (no interval); "
+               "**diverged** when a line has no finished seed and diverged runs. One verdict for the claim when "
+               "every pair agrees, else **mixed** (the pairs listed). Lines at the task's paper η (1) only.",
+    "dof_trend": "gap(n) = mean of A's final means − mean of B's final means at n DOF, per budget "
+                 "(U, samples) across experiments; **grows** when the gap rises at every step to more DOF, "
+                 "**shrinks** when it falls at every step, **mixed** otherwise; **not measured** with fewer "
+                 "than 2 DOF values holding both A and B.",
+    "eta_trend": f"per algorithm, the η values in [{ETA_RANGE[0]}, {ETA_RANGE[1]}] with finished seeds, their "
+                 "mean train reward over iterations (learning speed): **increasing** when it rises at every step "
+                 "to a larger η, **decreasing** when it falls at every step, **mixed** otherwise; **not "
+                 "measured** with fewer than 2 such η.",
+    "diverges": f"per algorithm, share of diverged runs at the largest η ≥ {LARGE_ETA:g} in the store against the "
+                "share at η ≤ 1: **diverged** when the large-η share is above 0 and above the η ≤ 1 share, **no "
+                f"divergence** otherwise; **not measured** without a run at η ≥ {LARGE_ETA:g}.",
+}
+
+
+@dataclass(frozen=True)
+class Claim:
+    id: str
+    figure: str
+    text: str
+    task: str
+    a: tuple[Line, ...]
+    b: tuple[Line, ...] | None        # None: every other line of the context; (): none (trend rules)
+    stat: str                         # a key of STATS: the summary columns <stat>_mean/_ci_low/_ci_high
+    rule: str                         # a key of RULES
+    expect: str                       # the verdict that means the paper's claim holds
+    context: tuple[str, ...] = CONTEXT
+    eta: float | None = 1.0           # compare lines at this η (None: every η)
+
+
+CLAIMS: tuple[Claim, ...] = (
+    Claim("fig5_dpn_above_dqn", "5", "DPN/DDPN above DQN/DDQN at ≈ 2000 samples (no demos)", "reacher",
+          DPNS, DQNS, "final_train", "compare", "above"),
+    Claim("fig5_more_dof", "5", "DPN's lead over DQN grows with the DOF", "reacher",
+          DPNS, DQNS, "final_train", "dof_trend", "grows", context=("task", "variant", "epochs", "samples")),
+    Claim("fig5_ddpn_ge_dpn", "5", "DDPN ≥ DPN (Dueling DPN outperformed DPN)", "reacher",
+          (("ddpn", "none"),), (("dpn", "none"),), "final_train", "compare", "above"),
+    Claim("fig6_larger_eta_faster", "6", "in η ∈ [0.01, 0.3] a larger η learns faster", "reacher",
+          (("dpn", "none"), ("ddpn", "none")), (), "train_auc", "eta_trend", "increasing",
+          context=(*CONTEXT, "algo"), eta=None),
+    Claim("fig6_large_eta_diverges", "6", "a very large η diverges", "reacher",
+          (("dpn", "none"), ("ddpn", "none")), (), "final_train", "diverges", "diverged",
+          context=(*CONTEXT, "algo"), eta=None),
+    Claim("fig7_lower_bellman", "7", "DPN/DDPN have a lower Bellman error than DQN/DDQN", "reacher",
+          DPNS, DQNS, "bellman", "compare", "below"),
+    Claim("demo_speeds_learning", "5, 9, 11", "demonstrations (init=demo) speed learning", "*",
+          (("*", "demo"),), (("*", "none"),), "train_auc", "compare", "above", context=(*CONTEXT, "algo")),
+    Claim("fig9_ddpn_above_ddqn", "9", "DDPN above DDQN on the handkerchief (with and without demos)", "handkerchief",
+          (("ddpn", "*"),), (("dueling_dqn", "*"),), "final_train", "compare", "above", context=(*CONTEXT, "init")),
+    Claim("fig11_only_ddpn_init_folds", "11", "only DDPN with init folds the t-shirt", "tshirt",
+          (("ddpn", "demo"),), None, "final_train", "compare", "above"),
+)
+
+
+# ---------------------------------------------------------------------------------- helpers
+def _matches(row, line: Line) -> bool:
+    return line[0] in ("*", row["algo"]) and line[1] in ("*", row["init"])
+
+
+def _pick(rows: pd.DataFrame, lines: tuple[Line, ...] | None, exclude: pd.DataFrame | None = None) -> pd.DataFrame:
+    if lines is None:
+        return rows[~rows.index.isin(exclude.index)] if exclude is not None else rows
+    return rows[[any(_matches(r, ln) for ln in lines) for _, r in rows.iterrows()]]
+
+
+def label(r) -> str:
+    name = f"{r['algo']}+demo" if r["init"] == "demo" else str(r["algo"])
+    eta = r.get("eta")
+    return name if eta is None or pd.isna(eta) or eta == 1.0 else f"{name} η={eta:g}"
+
+
+def _num(v, fmt: str = "+.3f") -> str:
+    return "n/a" if v is None or pd.isna(v) else format(float(v), fmt)
+
+
+def stat_text(r, stat: str) -> str:
+    ci = "" if pd.isna(r.get(f"{stat}_ci_low")) else f" [{_num(r[f'{stat}_ci_low'])}, {_num(r[f'{stat}_ci_high'])}]"
+    return f"{label(r)} {_num(r.get(f'{stat}_mean'))}{ci}"
+
+
+def beside_text(rows: pd.DataFrame, stat: str) -> str:
+    out = []
+    for _, r in rows.iterrows():
+        parts = []
+        for s in BESIDE:
+            if s == stat:
+                continue
+            name = {"final_train": "train", "final_eval": "eval",
+                    "outcome_train": f"train {r.get('outcome', 'outcome')}", "success_train": "train success"}[s]
+            parts.append(f"{name} {_num(r.get(f'{s}_mean'), '.3g')}")
+        out.append(f"{label(r)}: {', '.join(parts)}")
+    return "; ".join(out)
+
+
+def _diverged_note(rows: pd.DataFrame) -> str:
+    return "; ".join(f"{label(r)}: {int(r['diverged'])} of {int(r['runs'])} runs diverged"
+                     for _, r in rows.iterrows() if r.get("diverged", 0))
+
+
+def relation(a, b, stat: str) -> str:
+    """The pairwise rule (see RULES_TEXT['compare']) on two summary rows."""
+    for r in (a, b):
+        if r["seeds"] == 0 and r.get("diverged", 0):
+            return "diverged"
+    if a["seeds"] < 2 or b["seeds"] < 2:
+        return "too few seeds"
+    alo, ahi, blo, bhi = (a[f"{stat}_ci_low"], a[f"{stat}_ci_high"], b[f"{stat}_ci_low"], b[f"{stat}_ci_high"])
+    if any(pd.isna(v) for v in (alo, ahi, blo, bhi)):
+        return "not measured"
+    if alo > bhi:
+        return "above"
+    if ahi < blo:
+        return "below"
+    return "level"
+
+
+@dataclass
+class Result:
+    verdict: str
+    numbers: str = ""
+    beside: str = ""
+    note: str = ""
+    used: pd.DataFrame | None = None
+
+
+# ---------------------------------------------------------------------------------- rules
+def rule_compare(rows: pd.DataFrame, claim: Claim) -> Result | None:
+    if claim.eta is not None:
+        rows = rows[rows["eta"] == claim.eta]
+    a = _pick(rows, claim.a)
+    b = _pick(rows, claim.b, exclude=a)
+    if not len(a) or not len(b):
+        return None
+    pairs = {(label(ra), label(rb)): relation(ra, rb, claim.stat) for _, ra in a.iterrows() for _, rb in b.iterrows()}
+    found = set(pairs.values())
+    verdict = found.pop() if len(found) == 1 else "mixed"
+    used = pd.concat([a, b])
+    note = [] if verdict != "mixed" else ["; ".join(f"{x} {v} {y}" for (x, y), v in pairs.items())]
+    note += [n for n in (_diverged_note(used),) if n]
+    return Result(verdict, "; ".join(stat_text(r, claim.stat) for _, r in used.iterrows()),
+                  beside_text(used, claim.stat), " | ".join(note), used)
+
+
+def _steps(values: list[float]) -> str:
+    ups = [y > x for x, y in zip(values, values[1:])]
+    downs = [y < x for x, y in zip(values, values[1:])]
+    return "rises" if all(ups) else "falls" if all(downs) else "mixed"
+
+
+def rule_dof_trend(rows: pd.DataFrame, claim: Claim) -> Result | None:
+    rows = rows[rows["eta"] == claim.eta] if claim.eta is not None else rows
+    gaps, used = [], []
+    for n_dof, g in rows.groupby("n_dof", sort=True):
+        a, b = _pick(g, claim.a), _pick(g, claim.b)
+        ma, mb = a[f"{claim.stat}_mean"].dropna(), b[f"{claim.stat}_mean"].dropna()
+        if len(ma) and len(mb):
+            exps = ", ".join(sorted(set(g["experiment"].astype(str)))) if "experiment" in g else ""
+            gaps.append((int(n_dof), float(ma.mean() - mb.mean()), exps))
+            used.append(pd.concat([a, b]))
+    if not used:
+        return None
+    numbers = "; ".join(f"{n} DOF: gap {_num(v)} ({e})" for n, v, e in gaps)
+    if len(gaps) < 2:
+        return Result("not measured", numbers, note="one DOF only", used=pd.concat(used))
+    trend = _steps([v for _, v, _ in gaps])
+    verdict = {"rises": "grows", "falls": "shrinks"}.get(trend, "mixed")
+    all_used = pd.concat(used)
+    return Result(verdict, numbers, beside_text(all_used, claim.stat), _diverged_note(all_used), all_used)
+
+
+def rule_eta_trend(rows: pd.DataFrame, claim: Claim) -> Result | None:
+    a = _pick(rows, claim.a)
+    if a["eta"].nunique() < 2:   # a context of one η is no η experiment
+        return None
+    inside = a[(a["eta"] >= ETA_RANGE[0]) & (a["eta"] <= ETA_RANGE[1]) & (a["seeds"] > 0)].sort_values("eta")
+    numbers = "; ".join(f"η={r['eta']:g}: {_num(r[f'{claim.stat}_mean'])} ({int(r['seeds'])} seeds)"
+                        for _, r in inside.iterrows())
+    if len(inside) < 2:
+        return Result("not measured", numbers, note=f"fewer than 2 η in [{ETA_RANGE[0]}, {ETA_RANGE[1]}]", used=a)
+    trend = _steps(inside[f"{claim.stat}_mean"].tolist())
+    verdict = {"rises": "increasing", "falls": "decreasing"}.get(trend, "mixed")
+    return Result(verdict, numbers, beside_text(inside, claim.stat), _diverged_note(inside), inside)
+
+
+def rule_diverges(rows: pd.DataFrame, claim: Claim) -> Result | None:
+    a = _pick(rows, claim.a)
+    if a["eta"].nunique() < 2:
+        return None
+    share = lambda g: (int(g["diverged"].sum()), int(g["runs"].sum()))
+    large = a[a["eta"] >= LARGE_ETA]
+    small = a[a["eta"] <= 1.0]
+    ds, ns = share(small)
+    if not len(large):
+        return Result("not measured", f"η ≤ 1: {ds}/{ns} diverged", note=f"no run at η ≥ {LARGE_ETA:g}", used=a)
+    top = large[large["eta"] == large["eta"].max()]
+    dl, nl = share(top)
+    verdict = "diverged" if dl > 0 and dl / nl > (ds / ns if ns else 0.0) else "no divergence"
+    numbers = f"η={top['eta'].iloc[0]:g}: {dl}/{nl} diverged; η ≤ 1: {ds}/{ns} diverged"
+    return Result(verdict, numbers, beside_text(top, claim.stat), "", pd.concat([top, small]))
+
+
+RULES: dict[str, Callable[[pd.DataFrame, Claim], Result | None]] = {
+    "compare": rule_compare, "dof_trend": rule_dof_trend, "eta_trend": rule_eta_trend, "diverges": rule_diverges}
+
+
+# ---------------------------------------------------------------------------------- evaluation
+def _budget(used: pd.DataFrame) -> str:
+    def vals(col: str, fmt=lambda v: f"{v:g}") -> str:
+        if col not in used:
+            return "n/a"
+        found = sorted({float(v) for v in used[col].dropna()})
+        return "/".join(fmt(v) for v in found) or "n/a"
+    return f"I={vals('iterations')}, U={vals('epochs')}, {vals('samples', lambda v: f'{v:.0f}')} samples"
+
+
+def _agrees(verdict: str, expect: str) -> str:
+    opposite = {"above": "below", "below": "above", "grows": "shrinks", "increasing": "decreasing",
+                "diverged": "no divergence"}
+    if verdict == expect:
+        return "yes"
+    return "no" if opposite.get(expect) == verdict else "undecided"
+
+
+def evaluate(summary: pd.DataFrame, claims: tuple[Claim, ...] = CLAIMS) -> pd.DataFrame:
+    """One row per (claim, context) that fits, or one "not measured" row per claim none fits."""
+    out = []
+    for claim in claims:
+        rows = summary if claim.task == "*" else summary[summary["task"] == claim.task]
+        keys = [k for k in claim.context if k in rows.columns]
+        found = False
+        for key, g in (rows.groupby(keys, dropna=False, sort=True) if len(rows) else []):
+            res = RULES[claim.rule](g, claim)
+            if res is None:
+                continue
+            found = True
+            ctx = dict(zip(keys, key if isinstance(key, tuple) else (key,)))
+            used = res.used if res.used is not None else g
+            out.append(_row(claim, res, ctx, used))
+        if not found:
+            why = "no experiment of the selection holds these lines" + (
+                " at two η or more" if claim.rule in ("eta_trend", "diverges") else "")
+            out.append(_row(claim, Result("not measured", note=why), {}, None))
+    return pd.DataFrame(out)
+
+
+def _row(claim: Claim, res: Result, ctx: dict, used: pd.DataFrame | None) -> dict:
+    used = used if used is not None else pd.DataFrame()
+    exps = sorted(set(used["experiment"].astype(str))) if "experiment" in used else []
+    n_dof = ctx.get("n_dof")
+    return {"claim": claim.id, "figure": claim.figure, "text": claim.text, "metric": STATS[claim.stat],
+            "rule": claim.rule, "experiment": ", ".join(exps) or "—",
+            "task": ctx.get("task", claim.task), "n_dof": "" if n_dof is None or pd.isna(n_dof) else int(n_dof),
+            "variant": ctx.get("variant", "") or "",
+            "budget": _budget(used) if len(used) else "—",
+            "seeds": ", ".join(f"{label(r)} {int(r['seeds'])}" for _, r in used.iterrows()) if len(used) else "—",
+            "numbers": res.numbers, "beside": res.beside, "verdict": res.verdict,
+            "agrees": "—" if res.verdict == "not measured" else _agrees(res.verdict, claim.expect),
+            "note": res.note}
+
+
+def markdown(table: pd.DataFrame, selection: dict[str, str]) -> str:
+    """claims.md: the rules, the claims table, then one row per verdict."""
+    head = ["# The paper's claims, verdicts computed from the store", ""]
+    head += [f"- {k}: `{v}`" for k, v in selection.items() if v]
+    head += ["- statistics over FINISHED runs, one per seed (see the report's summary.md); intervals: 95 % "
+             "percentile bootstrap of the mean over seeds", "- `agrees`: yes when the verdict is the paper's "
+             "direction, no when it is the opposite, undecided otherwise (level, mixed, too few seeds)",
+             "- `beside`: the greedy eval and the outcome metrics, shown and never used for the verdict", "",
+             "## Rules", ""]
+    head += [f"- `{k}`: {v}" for k, v in RULES_TEXT.items()]
+    head += ["", "## Claims", "", "| claim | figure | claim (paper) | lines A | lines B | metric | rule | holds when |",
+             "|---|---|---|---|---|---|---|---|"]
+    fmt = lambda lines: "every other line" if lines is None else "—" if not lines else ", ".join(
+        f"{a}+demo" if i == "demo" else (a if i == "none" else f"{a} (init {i})") for a, i in lines)
+    head += [f"| {c.id} | {c.figure} | {c.text} | {fmt(c.a)} | {fmt(c.b)} | {STATS[c.stat]} | {c.rule} | "
+             f"{c.expect} |" for c in CLAIMS]
+    cols = ["claim", "experiment", "n_dof", "variant", "budget", "seeds", "verdict", "agrees", "numbers", "beside",
+            "note"]
+    body = table[cols].to_markdown(index=False) if len(table) else "(no claims)"
+    return "\n".join(head) + "\n\n## Verdicts\n\n" + body + "\n"
