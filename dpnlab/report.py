@@ -340,8 +340,8 @@ def _print_summary(summary: pd.DataFrame) -> None:
                      "train": pm(r["final_train_mean"], r["final_train_std"]),
                      "eval": pm(r["final_eval_mean"], r["final_eval_std"]),
                      "bellman": "" if pd.isna(r["bellman_mean"]) else r["bellman_mean"],
-                     "outcome": f"{r['outcome']} " + ("n/a" if pd.isna(r["outcome_train_mean"])
-                                                      else f"{r['outcome_train_mean']:.3g}"),
+                     "outcome": "n/a" if pd.isna(r["outcome_train_mean"])
+                     else f"{r['outcome']} {r['outcome_train_mean']:.3g}",
                      "success": "n/a" if pd.isna(r["success_train_mean"]) else f"{r['success_train_mean']:.2f}",
                      "to threshold": "" if pd.isna(r["samples_to_threshold"]) else int(r["samples_to_threshold"]),
                      "not finished": others})
