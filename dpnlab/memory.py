@@ -81,13 +81,19 @@ class Memory:
         return self._batch(torch.randint(0, self.size, (batch_size,), generator=generator))
 
     def state_dict(self) -> dict:
-        b = self.all()
-        return {"capacity": self.capacity, "obs": b.obs.clone(), "actions": b.actions.clone(),
-                "rewards": b.rewards.clone(), "next_obs": b.next_obs.clone(), "terminated": b.terminated.clone()}
+        """The stored slots as they lie in the ring (slot order, not age order) and the write
+        position: :meth:`sample` draws slot indices, so a restored ring must put every
+        transition back in its own slot, or a resumed run samples other transitions once the
+        ring has wrapped. (Before the ring is full, slot order is age order.)"""
+        n = self.size
+        return {"capacity": self.capacity, "pos": self.pos, "obs": self.obs[:n].clone(),
+                "actions": self.actions[:n].clone(), "rewards": self.rewards[:n].clone(),
+                "next_obs": self.next_obs[:n].clone(), "terminated": self.terminated[:n].clone()}
 
     def load_state_dict(self, state: dict) -> None:
         self.__init__(int(state["capacity"]), tuple(state["obs"].shape[1:]))
         n = int(state["actions"].shape[0])
         for key in ("obs", "next_obs", "actions", "rewards", "terminated"):
             getattr(self, key)[:n] = state[key]
-        self.size, self.pos = n, n % self.capacity
+        # checkpoints from before "pos" was saved hold the ring oldest first
+        self.size, self.pos = n, int(state.get("pos", n % self.capacity))

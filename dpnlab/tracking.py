@@ -28,6 +28,30 @@ RETRY_SECONDS = 120.0
 LOCK_SECONDS = 300.0
 RETRIES = {"count": 0}   # "database is locked" retries in this process (tests and diagnostics read it)
 
+# A stop (SIGINT/SIGTERM) must never be raised inside a store call: an exception thrown into
+# sqlalchemy mid-write leaves its connection holding sqlite's lock (kept alive by the
+# traceback), and every later write of the process then gets "database is locked" for minutes
+# (issue 18). dpnlab.commands.guard holds a signal that lands inside :func:`store_call` and
+# delivers it through ``STORE["deliver"]`` when the outermost call has returned; once a stop is
+# under way (``stop_by``) a busy store is retried until that deadline only.
+STORE: dict = {"depth": 0, "held": False, "deliver": None, "stop_by": None}
+
+
+@contextlib.contextmanager
+def store_call() -> Iterator[None]:
+    """A call into the MLflow store: a stop arriving inside waits until it has returned."""
+    STORE["depth"] += 1
+    try:
+        yield
+    finally:
+        STORE["depth"] -= 1
+        if STORE["depth"] == 0 and STORE["held"] and STORE["deliver"] is not None:
+            STORE["deliver"]()      # raises the held stop here, at a safe point
+
+
+def in_store_call() -> bool:
+    return STORE["depth"] > 0
+
 
 def runs_root() -> Path:
     """``<cwd>/runs`` as an absolute path: the default home of the store, artifacts and demos."""
@@ -45,17 +69,20 @@ def _retry(fn: Callable[[], T], what: str) -> T:
     writers and MLflow surfaces a busy writer as an error instead of waiting.
     """
     delay, deadline = 0.05, time.monotonic() + RETRY_SECONDS
-    while True:
-        try:
-            return fn()
-        except Exception as err:  # MlflowException / sqlalchemy OperationalError
-            text = str(err).lower()
-            if ("locked" not in text and "busy" not in text) or time.monotonic() > deadline:
-                raise
-            RETRIES["count"] += 1
-            log.debug("%s: database busy, retrying in %.2fs", what, delay)
-            time.sleep(delay * (1 + random.random()))
-            delay = min(delay * 2, 2.0)
+    with store_call():
+        while True:
+            try:
+                return fn()
+            except Exception as err:  # MlflowException / sqlalchemy OperationalError
+                text = str(err).lower()
+                stop_by = STORE["stop_by"]      # a stop under way: ending the runs may not take long
+                if ("locked" not in text and "busy" not in text) or \
+                        time.monotonic() > (deadline if stop_by is None else min(deadline, stop_by)):
+                    raise
+                RETRIES["count"] += 1
+                log.debug("%s: database busy, retrying in %.2fs", what, delay)
+                time.sleep(delay * (1 + random.random()))
+                delay = min(delay * 2, 2.0)
 
 
 def sqlite_path(uri: str) -> Path | None:
@@ -127,7 +154,7 @@ def open_store(uri: str) -> MlflowClient:
     if db is None:
         return MlflowClient(tracking_uri=uri)
     db.parent.mkdir(parents=True, exist_ok=True)
-    with store_lock(db):   # MlflowClient builds the store (schema, migrations) here
+    with store_call(), store_lock(db):   # MlflowClient builds the store (schema, migrations) here
         return _retry(lambda: MlflowClient(tracking_uri=uri), "open store")
 
 
@@ -203,7 +230,10 @@ class Tracker:
             _retry(lambda: self.client.log_artifact(self.run_id, str(path), artifact_path), "artifact")
 
     def artifact_uri(self) -> str:
-        return self.client.get_run(self.run_id).info.artifact_uri
+        return _retry(lambda: self.client.get_run(self.run_id).info.artifact_uri, "get_run")
+
+    def status(self) -> str:
+        return _retry(lambda: self.client.get_run(self.run_id).info.status, "get_run")
 
     def finish(self, status: str = "FINISHED") -> None:
         if self.run_id is not None:

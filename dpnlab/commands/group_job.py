@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from dpnlab.commands.common import SUMMARY, output_dir
-from dpnlab.commands.guard import run_dir_lock
-from dpnlab.commands.train import _mlflow_status, _train, resolve_resume
+from dpnlab.commands.guard import LOCK, run_dir_lock
+from dpnlab.commands.train import _train, resolve_resume
 from dpnlab.config import Config
 
 GROUP = "group.json"   # in a group job's dir: {"group", "seeds", "dirs"}; each seed's run lives in seed<s>/
@@ -47,24 +47,43 @@ def train_group(cfg: Config, out_dir: Path | None = None,
     out_dir = Path(out_dir or output_dir())
     out_dir.mkdir(parents=True, exist_ok=True)
     meta_path = out_dir / GROUP
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {
-        "group": uuid.uuid4().hex[:12], "seeds": list(cfg.seeds), "dirs": [f"seed{s}" for s in cfg.seeds]}
+    new_group = not meta_path.is_file()
+    meta = {"group": uuid.uuid4().hex[:12], "seeds": list(cfg.seeds), "dirs": [f"seed{s}" for s in cfg.seeds]} \
+        if new_group else json.loads(meta_path.read_text())
     meta_path.write_text(json.dumps(meta, indent=1))
     todo = sorted(resume_states) if resume_states is not None else list(cfg.seeds)
     specs = [(seed_config(cfg, s), out_dir / f"seed{s}", (resume_states or {}).get(s)) for s in todo]
     tags = {"group": meta["group"], "group_seeds": ",".join(map(str, meta["seeds"])),
             "group_dir": str(out_dir.resolve())}
-    with contextlib.ExitStack() as locks:
-        for _, d, _ in specs:
-            d.mkdir(parents=True, exist_ok=True)
-            locks.enter_context(run_dir_lock(d))
-        try:
-            if specs:
-                _train(cfg, specs, single=False, group_tags=tags)
-        except KeyboardInterrupt as err:
-            err.out_dir = out_dir          # the resume hint names the group
-            raise
+    try:
+        with contextlib.ExitStack() as locks:
+            for _, d, _ in specs:
+                d.mkdir(parents=True, exist_ok=True)
+                locks.enter_context(run_dir_lock(d))
+            try:
+                if specs:
+                    _train(cfg, specs, single=False, group_tags=tags)
+            except KeyboardInterrupt as err:
+                err.out_dir = out_dir          # the resume hint names the group
+                raise
+    except BaseException:
+        _discard_unstarted(out_dir, meta, new_group)
+        raise
     return group_summary(out_dir, cfg)
+
+
+def _discard_unstarted(out_dir: Path, meta: dict, new_group: bool) -> None:
+    """The job stopped before some seeds had a run (bad input found by the job, a stop during
+    start-up): their ``seed<s>/`` dirs hold nothing but the lock file; remove them, and a
+    ``group.json`` this job wrote when no seed of it was started, as a single run leaves
+    nothing (its Hydra dir then goes too: :func:`dpnlab.commands.guard.discard_own_dir`)."""
+    import shutil
+    for d in meta["dirs"]:
+        seed_dir = out_dir / d
+        if seed_dir.is_dir() and {p.name for p in seed_dir.iterdir()} <= {LOCK}:
+            shutil.rmtree(seed_dir, ignore_errors=True)
+    if new_group and not any((out_dir / d).exists() for d in meta["dirs"]):
+        (out_dir / GROUP).unlink(missing_ok=True)
 
 
 def group_summary(out_dir: Path, cfg: Config) -> list[dict[str, Any]]:
@@ -92,27 +111,104 @@ def group_summary(out_dir: Path, cfg: Config) -> list[dict[str, Any]]:
     return rows
 
 
-def resolve_group_resume(cfg: Config, explicit: list[str]) -> tuple[Config, dict[int, dict]] | None:
-    """``resume=<group dir>`` (a dir with ``group.json``): the group's config and the checkpoint
-    of every seed that has not finished (each checked as :func:`resolve_resume` checks one run).
-    None when ``resume`` names no group (a run dir, a checkpoint, an MLflow run id: one run)."""
+def resolve_group_resume(cfg: Config, explicit: list[str]) -> tuple[Config, dict[int, dict | None]] | None:
+    """``resume=<group dir>`` (a dir with ``group.json``): the group's config and what each
+    seed that has not finished continues from: its checkpoint (each checked as
+    :func:`resolve_resume` checks one run), or None for a seed stopped during start-up before
+    its first checkpoint (it starts afresh). A seed that ended diverged stays ended (it would
+    diverge again): said on stdout. ``seeds=``/``seed=`` on the command line are errors: the
+    seeds are the group's. None when ``resume`` names no group (one run)."""
+    from dpnlab.config import ConfigError
+    from dpnlab.loop import CHECKPOINT
     path = Path(str(cfg.resume))
     if not (path.is_dir() and (path / GROUP).is_file()):
         return None
     meta = json.loads((path / GROUP).read_text())
-    states: dict[int, dict] = {}
+    given = {item.lstrip("+~").split("=", 1)[0] for item in explicit}
+    if "seeds" in given and list(cfg.seeds or []) != list(meta["seeds"]):
+        raise ConfigError(f"resume: seeds={list(cfg.seeds) if cfg.seeds else cfg.seeds} contradicts the group's "
+                          f"seeds={meta['seeds']} ({path}); resume={path}/seed<s> continues one seed alone")
+    if "seed" in given:
+        raise ConfigError(f"resume: seed={cfg.seed} with a group ({path}, seeds={meta['seeds']}): the group resumes "
+                          f"all its seeds; resume={path}/seed<s> continues one seed alone")
+    states: dict[int, dict | None] = {}
     group_cfg = None
     for seed, d in zip(meta["seeds"], meta["dirs"]):
+        if not (path / d / CHECKPOINT).is_file():
+            states[int(seed)] = None         # stopped before its first checkpoint: starts afresh
+            continue
         one = copy.deepcopy(cfg)
         one.resume = str(path / d)
         old, state = resolve_resume(one, explicit, group=True)
         group_cfg = group_cfg or old
-        if int(state["loop"]["iteration"]) >= old.iterations and _mlflow_status(old, state["run_id"]) == "FINISHED":
+        status, tags = _run_end(old, state["run_id"])
+        if int(state["loop"]["iteration"]) >= old.iterations and status == "FINISHED":
+            continue
+        if tags.get("status") == "diverged" or _seed_status(path / d) == "diverged":
+            _keep_diverged(path / d, int(seed), state, tags)
             continue
         states[int(seed)] = state
+    if group_cfg is None:
+        raise ConfigError(f"resume: group {path} has no checkpoint: it was stopped before any seed's first "
+                          "one; start it again")
+    for seed in [s for s, st in states.items() if st is None]:
+        _end_orphan(path / f"seed{seed}")
     group_cfg = copy.deepcopy(group_cfg)
     group_cfg.seeds, group_cfg.seed, group_cfg.resume = list(meta["seeds"]), int(meta["seeds"][0]), cfg.resume
     return group_cfg, states
+
+
+def _run_end(cfg: Config, run_id: str) -> tuple[str | None, dict[str, str]]:
+    """The run's status and tags in its store ((None, {}) when they cannot be read)."""
+    from dpnlab.tracking import open_store, store_call
+    try:
+        with store_call():
+            run = open_store(cfg.tracking.uri).get_run(run_id)
+        return run.info.status, dict(run.data.tags)
+    except Exception:
+        return None, {}
+
+
+def _seed_status(seed_dir: Path) -> str | None:
+    try:
+        return json.loads((seed_dir / SUMMARY).read_text()).get("status")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def _keep_diverged(seed_dir: Path, seed: int, state: dict, tags: dict[str, str]) -> None:
+    """A seed that ended diverged is not resumed: say so; give it its summary (a kill after its
+    divergence, before the group's end, left it none)."""
+    reason = tags.get("diverged", "")
+    at = tags.get("diverged_iteration", "?")
+    why = f": {reason}" if reason else ""
+    print(f"seed {seed} ended diverged at iteration {at} (MLflow run {state['run_id']}{why}): not resumed, "
+          "it stays ended")
+    if _seed_status(seed_dir) != "diverged":
+        (seed_dir / SUMMARY).write_text(json.dumps(
+            {"status": "diverged", "seed": seed, "run_id": state["run_id"], "out_dir": str(seed_dir),
+             "error": f"diverged at iteration {at}: {reason}".rstrip(": ")}, indent=1))
+
+
+def _end_orphan(seed_dir: Path) -> None:
+    """A seed whose MLflow run was created but which has no checkpoint (``kill -9`` between the
+    two) starts afresh in a new run: the old one is ended KILLED, not left RUNNING."""
+    from dpnlab.commands.common import JOB
+    from dpnlab.tracking import Tracker
+    try:
+        job = json.loads((seed_dir / JOB).read_text())
+    except (OSError, ValueError):
+        return
+    try:
+        t = Tracker(job["tracking_uri"], "unused")
+        t.run_id = job["run_id"]
+        if t.status() == "RUNNING":
+            t.set_tags({"status": "killed", "ended_in": "start", "restarted": "resume= started the seed afresh "
+                        "(no checkpoint)"})
+            t.finish("KILLED")
+    except Exception:   # the resume matters more than the old run's mark
+        pass
+    (seed_dir / JOB).unlink(missing_ok=True)
 
 
 def group_result(group_dir: Path, rows: list[dict]) -> dict[str, Any]:

@@ -19,7 +19,10 @@ import logging
 import os
 import shutil
 import signal
+import socket
 import sys
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import FrameType
@@ -47,56 +50,177 @@ class Interrupted(KeyboardInterrupt):
         return signal.Signals(self.signum).name
 
 
-_STATE: dict[str, int] = {"deferring": 0, "pending": 0}
+STOP_SECONDS = 15.0   # how long ending the runs may retry a busy store once a stop is under way
+STOP_LIMIT = 60.0     # after the first stop signal the process is gone within this, whatever it waits on
+# deferring: inside deferred_signals (ending runs); pending: a stop held until a safe point;
+# stopping: the signal of the stop under way (held or raised), so that a second one ends at once
+_STATE: dict[str, int] = {"deferring": 0, "pending": 0, "stopping": 0}
+_STORE_CODE = ("sqlalchemy.", "alembic.", "mlflow.store.", "mlflow.tracking.", "mlflow.utils.")
+
+
+def _in_store(frame: FrameType | None) -> bool:
+    """Whether the interrupted code is inside a store call: a :func:`dpnlab.tracking.store_call`,
+    or any frame of MLflow's store/sqlalchemy (a client call made outside the Tracker)."""
+    from dpnlab.tracking import in_store_call
+    if in_store_call():
+        return True
+    while frame is not None:
+        if frame.f_globals.get("__name__", "").startswith(_STORE_CODE):
+            return True
+        frame = frame.f_back
+    return False
 
 
 def _handler(signum: int, frame: FrameType | None) -> None:
-    if _STATE["deferring"]:            # ending the run right now: note it, do not interrupt the cleanup
-        _STATE["pending"] = _STATE["pending"] or signum
+    from dpnlab import tracking
+    if _STATE["stopping"]:             # a second signal: the stop under way may be waiting on a busy store
+        _exit_now(signum)
+    _STATE["stopping"] = signum
+    tracking.STORE["stop_by"] = time.monotonic() + STOP_SECONDS
+    if _STATE["deferring"] or _in_store(frame):
+        _STATE["pending"] = signum     # delivered when the store call / the run's ending is over
+        tracking.STORE["held"] = True
+        if not _STATE["deferring"] and not tracking.in_store_call():
+            signal.setitimer(signal.ITIMER_REAL, 0.02)   # MLflow code outside a store_call: poll for its end
         return
     raise Interrupted(signum)
+
+
+def _poll(signum: int, frame: FrameType | None) -> None:
+    """SIGALRM while a stop is held: deliver it once the code is out of the store."""
+    if not _STATE["pending"]:
+        return
+    if _STATE["deferring"] or _in_store(frame):
+        signal.setitimer(signal.ITIMER_REAL, 0.02)
+        return
+    _deliver()
+
+
+def _deliver() -> None:
+    """Raise the held stop (called at a safe point: no store call open, no run being ended)."""
+    from dpnlab import tracking
+    if _STATE["deferring"] or tracking.in_store_call():
+        return
+    signum, _STATE["pending"] = _STATE["pending"], 0
+    tracking.STORE["held"] = False
+    if signum:
+        raise Interrupted(signum)
+
+
+def _exit_now(signum: int, why: str = "again while stopping") -> None:
+    """A second Ctrl-C/SIGTERM while the first is being handled, or a stop that took over
+    :data:`STOP_LIMIT`: the process ends now (the last checkpoint is valid; runs not yet marked
+    stay RUNNING and ``resume=`` continues them)."""
+    os.write(2, (f"dpnlab: {signal.Signals(signum).name} {why}: exiting now "
+                 "(runs not yet marked KILLED stay RUNNING; resume= continues them)\n").encode())
+    os._exit(128 + signum)
+
+
+class _Watch:
+    """Counts SIGINT/SIGTERM as they arrive, in a thread (``signal.set_wakeup_fd``): the Python
+    handler runs only when the main thread is back in Python, which a write blocked on a busy
+    sqlite (its 20 s busy timeout, in C) delays. The second signal, or a stop still going after
+    :data:`STOP_LIMIT`, ends the process at once."""
+
+    def __init__(self) -> None:
+        self._r, self._w = socket.socketpair()
+        self._w.setblocking(False)
+        self._old = signal.set_wakeup_fd(self._w.fileno(), warn_on_full_buffer=False)
+        threading.Thread(target=self._run, name="dpnlab-signals", daemon=True).start()
+
+    def _run(self) -> None:
+        seen, first = 0, None
+        with self._r:
+            while True:
+                self._r.settimeout(None if first is None else max(0.0, first[1] + STOP_LIMIT - time.monotonic()))
+                try:
+                    data = self._r.recv(64)
+                except TimeoutError:
+                    _exit_now(first[0], f"stop took over {STOP_LIMIT:.0f} s")
+                except OSError:
+                    return
+                if not data:          # closed: the scope is over
+                    return
+                for signum in data:
+                    if signum in (signal.SIGINT, signal.SIGTERM):
+                        seen += 1
+                        if seen >= 2:
+                            _exit_now(signum)
+                        first = (signum, time.monotonic())
+
+    def close(self) -> None:
+        signal.set_wakeup_fd(self._old)
+        self._w.close()
+
+
+def _reset() -> None:
+    from dpnlab import tracking
+    _STATE.update(pending=0, stopping=0)
+    tracking.STORE.update(held=False, stop_by=None)
+
+
+def handlers_installed() -> bool:
+    return signal.getsignal(signal.SIGTERM) is _handler
 
 
 @contextlib.contextmanager
 def signal_handlers() -> Iterator[None]:
     """Inside, SIGINT and SIGTERM raise :class:`Interrupted` in the main thread (no-op in other
-    threads); the previous handlers come back at the end (``main`` is also called in-process)."""
+    threads), never inside a store call (held until it returns: :func:`dpnlab.tracking.store_call`);
+    a second signal while the first is handled ends the process at once (exit 128 + signal).
+    The previous handlers come back at the end (``main`` is also called in-process); nested
+    (the job function inside ``main``), the outer one keeps them."""
+    from dpnlab import tracking
+    if handlers_installed():
+        yield
+        return
     old = {}
     try:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, _handler)
+        for sig, fn in ((signal.SIGINT, _handler), (signal.SIGTERM, _handler), (signal.SIGALRM, _poll)):
+            old[sig] = signal.signal(sig, fn)
     except ValueError:   # not the main thread (a launcher's worker thread): keep the defaults
         pass
+    _reset()
+    tracking.STORE["deliver"] = _deliver if old else None
+    watch = _Watch() if old else None
     try:
         yield
     finally:
+        if watch is not None:
+            watch.close()
+            signal.setitimer(signal.ITIMER_REAL, 0)
         for sig, handler in old.items():
             signal.signal(sig, handler)
+        tracking.STORE["deliver"] = None
+        _reset()
 
 
 @contextlib.contextmanager
 def deferred_signals() -> Iterator[None]:
-    """Signals arriving inside are noted and dropped: the block ends a run (its status and
-    tags), and a second Ctrl-C must not cut that in half. The process exits right after."""
+    """A block that ends a run (its status and tags): a signal arriving inside is held until the
+    block is over; if a stop is already under way, a second signal ends the process at once
+    (the stop's own writes are bounded by :data:`STOP_SECONDS` of retries on a busy store)."""
     _STATE["deferring"] += 1
     try:
         yield
     finally:
         _STATE["deferring"] -= 1
         if not _STATE["deferring"] and _STATE["pending"]:
-            log.info("%s while ending the run: ignored", signal.Signals(_STATE["pending"]).name)
-            _STATE["pending"] = 0
+            _deliver()
 
 
 def interrupted_line(err: KeyboardInterrupt) -> tuple[str, int]:
     """The one stderr line for a stop by signal, and the exit code."""
     name = err.name if isinstance(err, Interrupted) else "SIGINT"
     code = err.exit_code if isinstance(err, Interrupted) else 130
-    run_id, out_dir = getattr(err, "run_id", None), getattr(err, "out_dir", None)
-    if run_id:
+    run_ids, out_dir = getattr(err, "run_ids", None) or [], getattr(err, "out_dir", None)
+    if not run_ids and getattr(err, "run_id", None):
+        run_ids = [err.run_id]
+    if run_ids:
         resumable = out_dir and any((Path(out_dir) / f).is_file() for f in ("checkpoint.pt", "group.json"))
         where = f"; resume: dpnlab train resume={out_dir}" if resumable else ""
-        return f"dpnlab: interrupted ({name}): MLflow run {run_id} marked KILLED{where}", code
+        runs = f"run {run_ids[0]}" if len(run_ids) == 1 else f"runs {', '.join(run_ids)}"
+        return f"dpnlab: interrupted ({name}): MLflow {runs} marked KILLED{where}", code
     return f"dpnlab: interrupted ({name})", code
 
 
@@ -141,7 +265,11 @@ def ended_run(tracker, out_dir: Path, phase: Phase) -> Iterator[None]:
     except KeyboardInterrupt as err:
         status, tags = "KILLED", {"status": "killed",
                                   "killed_by": err.name if isinstance(err, Interrupted) else "SIGINT"}
-        err.run_id, err.out_dir = tracker.run_id, out_dir
+        if tracker.run_id is not None:   # a group: every seed's guard adds its run (the stop line names all)
+            ids = getattr(err, "run_ids", None) or []
+            err.run_ids = [*ids, tracker.run_id] if tracker.run_id not in ids else ids
+            err.run_id = err.run_ids[0]
+        err.out_dir = out_dir
         raise
     except BaseException as err:
         tags["error"] = f"{type(err).__name__}: {err}".splitlines()[0][:500] if str(err) else type(err).__name__

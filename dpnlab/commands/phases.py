@@ -93,11 +93,20 @@ def run_phases(cfg: Config, members: Sequence[Member], make_group: Callable[[], 
                 for i, out in outcomes.items():
                     m = members[i]
                     if isinstance(out, Diverged):
+                        m.phase(diverged_in(out))
                         _diverged(m, out, single)
                         continue
-                    m.phase("checkpoint")   # checkpoint first, then metrics: a kill in between is repaired on resume
-                    m.run.save_checkpoint(m.out_dir / _ckpt(), m.tracker.run_id)
-                    m.tracker.log_metrics(out, step=m.run.state.samples)
+                    try:
+                        # checkpoint first, then metrics: a kill in between is repaired on resume
+                        m.phase("checkpoint")
+                        m.run.save_checkpoint(m.out_dir / _ckpt(), m.tracker.run_id)
+                        m.phase("metrics")
+                        m.tracker.log_metrics(out, step=m.run.state.samples)
+                    except Diverged as err:     # this seed alone: the others go on
+                        err.iteration = err.iteration or m.run.state.iteration
+                        group.drop(i)
+                        _diverged(m, err, single)
+                        continue
                     bars.iteration(m.run.state.iteration - 1, m.run.state.samples, out,
                                    label=None if single else f"seed={m.seed}")
                     if m.run.state.iteration >= m.run.cfg.iterations:
@@ -138,6 +147,21 @@ class _Phases:
                     m.phase("evaluation")
 
 
+def diverged_in(err: Exception) -> str:
+    """The phase a divergence reported at an iteration's end happened in, for ``ended_in``:
+    the group's own word (``err.phase``) where it gives one, else read from where the reason
+    comes from (UpdatePNetwork, acting / DQN's per-step update, the iteration's metrics)."""
+    phase = getattr(err, "phase", None)
+    if phase:
+        return str(phase)
+    reason = str(getattr(err, "reason", err))
+    if "UpdatePNetwork" in reason:
+        return "update"
+    if "while acting" in reason or "gradient step" in reason:
+        return "acting"
+    return "metrics"    # dpnlab.metrics.check_divergence: the iteration's loss, Bellman error, outputs
+
+
 def _diverged(m: Member, err: Exception, single: bool) -> None:
     if single:
         raise err
@@ -176,24 +200,27 @@ def _initialise(members: Sequence[Member], group, single: bool) -> None:
             and m.run.state.iteration == 0 and len(m.run.memory) == 0]
     if not todo:
         return
+    from dpnlab.metrics import Diverged
     for i in todo:
         members[i].phase("initialisation")
     diverged = group.initialise(todo)
     group.export_state()
     for i in todo:
         m = members[i]
-        if i in diverged:
-            diverged[i].iteration = 0
+        try:
+            if i in diverged:
+                raise diverged[i]
+            m.run.save_checkpoint(m.out_dir / _ckpt(), m.tracker.run_id)
+            init_metrics = {"init/loss": m.run.init_loss,   # the demonstrator's level: a reference line of the report
+                            "demo/avg_reward": float(m.run.demo_batch.rewards.float().mean())}
+            m.tracker.set_tags({"demo_source": str(m.run.demo_source)})
+            init_metrics = {k: v for k, v in init_metrics.items() if not math.isnan(v)}
+            if init_metrics:
+                m.tracker.log_metrics(init_metrics, step=0)
+        except Diverged as err:      # this seed alone (a single run: raised at once)
+            err.iteration = 0
             group.drop(i)
-            _diverged(m, diverged[i], single)
-            continue
-        m.run.save_checkpoint(m.out_dir / _ckpt(), m.tracker.run_id)
-        init_metrics = {"init/loss": m.run.init_loss,   # the demonstrator's level: a reference line of the report
-                        "demo/avg_reward": float(m.run.demo_batch.rewards.float().mean())}
-        m.tracker.set_tags({"demo_source": str(m.run.demo_source)})
-        init_metrics = {k: v for k, v in init_metrics.items() if not math.isnan(v)}
-        if init_metrics:
-            m.tracker.log_metrics(init_metrics, step=0)
+            _diverged(m, err, single)
 
 
 def log_artifacts(tracker, run, out_dir: Path) -> None:

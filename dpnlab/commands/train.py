@@ -21,8 +21,10 @@ from dpnlab.commands.common import JOB, SUMMARY, JobState, explicit_overrides, f
 from dpnlab.commands.guard import (
     RunBusy,
     discard_own_dir,
+    handlers_installed,
     interrupted_line,
     run_dir_lock,
+    signal_handlers,
 )
 from dpnlab.config import Config, ConfigError, to_flat_params, validate
 from dpnlab.demos import DemoError
@@ -143,6 +145,9 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
     except ConfigError as err:
         raise ConfigError(f"checkpoint {state['path']}: its config is invalid here ({err})") from None
     now_flat, old_flat = to_flat_params(cfg), to_flat_params(old)
+    if not group and cfg.seeds and any(item.lstrip("+~").split("=", 1)[0] == "seeds" for item in explicit):
+        raise ConfigError(f"resume: seeds={list(cfg.seeds)} contradicts the checkpoint, one run of seed={old.seed} "
+                          f"({state['path']}): a resumed run keeps its own seed; drop seeds")
     for item in explicit:
         key = item.lstrip("+~").split("=", 1)[0]
         if key in RESUMABLE or key.startswith("hydra") or key in ("experiment", "seeds") or (group and key == "seed"):
@@ -191,6 +196,10 @@ def _job(cfg: Config, multirun: bool) -> dict[str, Any]:
     from dpnlab.preflight_checks import check_environment
     from dpnlab.tracking import resolve_uri
     explicit = explicit_overrides()
+    keys = {item.lstrip("+~").split("=", 1)[0] for item in explicit}
+    if cfg.seeds and not cfg.resume and "seed" in keys:
+        raise ConfigError(f"seed={cfg.seed} and seeds={list(cfg.seeds)} both given: seeds trains those seeds and "
+                          "seed would be dropped; drop seed (or put it in seeds)")
     state, states = None, None
     resumed_group = resolve_group_resume(cfg, explicit) if cfg.resume else None
     if resumed_group is not None:
@@ -201,9 +210,13 @@ def _job(cfg: Config, multirun: bool) -> dict[str, Any]:
     check_environment(cfg)
     if resumed_group is not None:
         group_dir = Path(str(cfg.resume))
-        if not states:
-            print(f"group {group_dir} already finished: nothing to do")
-        rows = train_group(cfg, out_dir=group_dir, resume_states=states) if states else group_summary(group_dir, cfg)
+        if states:
+            rows = train_group(cfg, out_dir=group_dir, resume_states=states)
+        else:
+            rows = group_summary(group_dir, cfg)
+            done = all(r.get("status") == "finished" for r in rows)
+            print(f"group {group_dir} already finished: nothing to do" if done else
+                  f"group {group_dir}: nothing left to resume (seeds that ended diverged stay ended)")
         discard_own_dir(multirun)
         return group_result(group_dir, rows)
     if cfg.seeds:
@@ -229,6 +242,14 @@ def train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
     a config error the Hydra run dir this job got is removed again (single runs: a sweep keeps
     each job's dir for its table)."""
     JobState.started = True
+    # in a launcher's worker process (joblib/loky, submitit) dpnlab's entry point never ran: the
+    # job installs the handlers itself, so SIGTERM there also ends the run KILLED (issue 18)
+    worker = not handlers_installed()
+    with signal_handlers():
+        return _entry(dcfg, worker)
+
+
+def _entry(dcfg: DictConfig, worker: bool) -> dict[str, Any] | None:
     from dpnlab.metrics import Diverged
     multirun = hydra_tags().get("sweep_id") is not None
     try:
@@ -245,12 +266,17 @@ def train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
             fail(msg, code=3)
         summary = {"status": "diverged", "error": msg}
     except KeyboardInterrupt as err:   # Ctrl-C or SIGTERM: the guard marked the run KILLED
-        if multirun:
+        if multirun and worker:         # this worker's job ends killed; the sweep's table says so
+            line, _ = interrupted_line(err)
+            print(line, file=sys.stderr)
+            summary = {"status": "killed", "error": line.removeprefix("dpnlab: ")}
+        elif multirun:                  # the sweep's own process (basic launcher): the sweep stops
             raise
-        discard_own_dir(multirun)
-        line, code = interrupted_line(err)
-        print(line, file=sys.stderr)
-        raise SystemExit(code) from None
+        else:
+            discard_own_dir(multirun)
+            line, code = interrupted_line(err)
+            print(line, file=sys.stderr)
+            raise SystemExit(code) from None
     except Exception as err:
         if not multirun:
             raise
