@@ -61,7 +61,9 @@ def preset_facts(name: str) -> dict:
 
 def preset_grid(name: str) -> tuple[list[str], int]:
     """The preset's own sweep cut down (the first swept key to two values, the others to one,
-    :data:`PICK` where given), as command-line overrides, and the number of jobs that makes."""
+    :data:`PICK` where given), as command-line sweeps (``line=random,supervised``: what a user
+    types; Hydra's basic sweeper lets them replace the preset's grid key by key), and the number
+    of jobs that makes."""
     facts = preset_facts(name)
     if facts["optuna"]:
         return [f"hydra.sweeper.n_trials={N_TRIALS}"], N_TRIALS
@@ -69,7 +71,7 @@ def preset_grid(name: str) -> tuple[list[str], int]:
     for k, (key, values) in enumerate(facts["params"].items()):
         values = [v.strip() for v in str(values).split(",")]
         keep = PICK[key].split(",") if key in PICK else values[: 2 if k == 0 else 1]
-        out.append(f"hydra.sweeper.params.{key}='{','.join(keep)}'")   # quoted: the grid's string
+        out.append(f"{key}={','.join(keep)}")   # the command line's sweep replaces the preset's (Hydra)
         jobs *= len(keep)
     return out, jobs
 

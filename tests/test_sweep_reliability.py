@@ -153,3 +153,20 @@ def test_a_stopped_study_marks_its_trial_failed(tmp_path):
     (states,) = _trials(tmp_path).values()
     assert states == ["FAIL"], states
     assert "Traceback" not in out + err
+
+
+def test_job_result_float_is_the_objective_or_an_error():
+    """What the Optuna sweeper reads: the final train reward, or a ValueError (FAILED trial) for a
+    job that did not finish or has no finite objective; the plugin's warning gets one short line."""
+    import math
+
+    import pytest
+
+    from dpnlab.tune import JobResult
+    assert float(JobResult({"status": "finished", "train/avg_reward": -0.5})) == -0.5
+    for bad in ({"status": "diverged", "error": "loss = 1e9", "train/avg_reward": -0.5},
+                {"status": "finished", "train/avg_reward": math.nan}, {"status": "invalid"}):
+        with pytest.raises(ValueError):
+            float(JobResult(bad))
+    assert f"{JobResult({'status': 'diverged', 'error': 'loss = 1e9'})}" == "the trial's job diverged: loss = 1e9"
+    assert JobResult({"status": "finished"}) == {"status": "finished"}   # still a plain dict to everyone else
