@@ -189,13 +189,14 @@ class Tracker:
             return _retry(get_or_create, "experiment")
 
     def start(self, run_name: str, params: dict[str, str], tags: dict[str, str]) -> str:
-        exp_id = self.experiment_id()
-        run = _retry(lambda: self.client.create_run(exp_id, run_name=run_name, tags=tags), "create_run")
-        self.run_id = run.info.run_id
         from mlflow.entities import Param
-        items = [Param(k, v[:6000]) for k, v in params.items()]
-        for i in range(0, len(items), 100):
-            _retry(lambda chunk=items[i:i + 100]: self.client.log_batch(self.run_id, params=chunk), "params")
+        with store_call():   # one call: a stop during it arrives once run_id is known (the guard ends that run)
+            exp_id = self.experiment_id()
+            run = _retry(lambda: self.client.create_run(exp_id, run_name=run_name, tags=tags), "create_run")
+            self.run_id = run.info.run_id
+            items = [Param(k, v[:6000]) for k, v in params.items()]
+            for i in range(0, len(items), 100):
+                _retry(lambda chunk=items[i:i + 100]: self.client.log_batch(self.run_id, params=chunk), "params")
         return self.run_id
 
     def attach(self, run_id: str) -> None:
