@@ -80,6 +80,9 @@ CLAIMS: tuple[Claim, ...] = (
           context=(*CONTEXT, "algo"), eta=None),
     Claim("fig7_lower_bellman", "7", "DPN/DDPN have a lower Bellman error than DQN/DDQN", "reacher",
           DPNS, DQNS, "bellman", "compare", "below"),
+    Claim("fig7_lower_bellman_same_schedule", "7", "… also against DQN/DDQN under DPN's schedule and loss (the "
+          "_episode lines: only the target differs)", "reacher",
+          DPNS, (("dueling_dqn_episode", "none"), ("dqn_episode", "none")), "bellman", "compare", "below"),
     Claim("demo_speeds_learning", "5, 9, 11", "demonstrations (init=demo) speed learning", "*",
           (("*", "demo"),), (("*", "none"),), "train_auc", "compare", "above", context=(*CONTEXT, "algo")),
     Claim("fig9_ddpn_above_ddqn", "9", "DDPN above DDQN on the handkerchief (with and without demos)", "handkerchief",
@@ -315,3 +318,19 @@ def markdown(table: pd.DataFrame, selection: dict[str, str]) -> str:
             "note"]
     body = table[cols].to_markdown(index=False) if len(table) else "(no claims)"
     return "\n".join(head) + "\n\n## Verdicts\n\n" + body + "\n"
+
+
+def readme_table(table: pd.DataFrame) -> str:
+    """claims_readme.md: the verdicts as the README shows them (claim, runs used, numbers, verdict).
+
+    The README's claims table is this text verbatim (``tests/test_claims.py`` checks it against the
+    committed ``docs/results/claims/claims_readme.md``), so it is output, never prose."""
+    text = {c.id: c.text for c in CLAIMS}
+    lines = ["| claim (paper) | experiment | budget | seeds | numbers (the claim's statistic) | verdict | agrees |",
+             "|---|---|---|---|---|---|---|"]
+    for r in table.to_dict("records"):
+        cells = [f"{text.get(r['claim'], r['claim'])} (`{r['claim']}`)", r.get("experiment") or "—",
+                 r.get("budget") or "—", r.get("seeds") or "—", r.get("numbers") or "—",
+                 f"**{r['verdict']}**", r.get("agrees") or "—"]
+        lines.append("| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |")
+    return "\n".join(lines) + "\n"

@@ -9,6 +9,8 @@ two-algorithm smoke sweep.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pandas as pd
 import pytest
 from conftest import error_lines, run_cli
@@ -206,3 +208,19 @@ def test_real_two_algorithm_smoke_sweep(tmp_path):
     assert (r["experiment"], r["seeds"], r["budget"]) == ("smoke", "ddpn 2, dqn 2", "I=2, U=2, 20 samples")
     assert r["verdict"] in ("above", "level", "below")
     assert _one(csv, "fig11_only_ddpn_init_folds")["verdict"] == "not measured"
+
+
+def test_readme_table_rows_and_the_readme_holds_the_committed_output():
+    """claims_readme.md: one row per verdict, the claim's text, the runs, the verdict in bold; the
+    README's claims table is the committed docs/results/claims/claims_readme.md verbatim."""
+    table = _verdicts([{"algo": "ddpn", "finals": HIGH}, {"algo": "dqn", "finals": LOW}])
+    text = claims.readme_table(table)
+    lines = text.splitlines()
+    assert len(lines) == 2 + len(table)
+    row = next(ln for ln in lines if "`fig5_dpn_above_dqn`" in ln)
+    assert row.startswith("| DPN/DDPN above DQN/DDQN") and "| fig5_cpu |" in row and "| **above** | yes |" in row
+    assert "ddpn 3, dqn 3" in row
+    root = Path(__file__).resolve().parents[1]
+    committed = (root / "docs" / "results" / "claims" / "claims_readme.md").read_text()
+    assert committed.startswith("| claim (paper) |")
+    assert committed in (root / "README.md").read_text()

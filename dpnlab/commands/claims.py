@@ -52,8 +52,9 @@ def main(argv: list[str]) -> int:
         text = text.replace("\n## Rules", "".join(f"- warning: {w}\n" for w in warnings) + "\n## Rules", 1)
     (out / "claims.md").write_text(text)
     table.to_csv(out / "claims.csv", index=False)
+    (out / "claims_readme.md").write_text(claims.readme_table(table))
     rows = table.to_dict("records")
     console.console.print(console.table(f"claims ({len(rows)} rows)", rows,
                                         ["claim", "experiment", "n_dof", "budget", "verdict", "agrees"]))
-    console.console.print(f"claims: {out / 'claims.md'}, {out / 'claims.csv'}")
+    console.console.print(f"claims: {out / 'claims.md'}, {out / 'claims.csv'}, {out / 'claims_readme.md'}")
     return 0
