@@ -10,14 +10,25 @@ exists. ``ui``, ``report``, ``rollout`` and ``gradcam`` are plain functions of `
 
 from __future__ import annotations
 
+import importlib
+import itertools
 import sys
+from importlib.metadata import PackageNotFoundError, version
 
 import hydra
+from hydra import compose, initialize_config_module
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.errors import HydraException, MissingConfigException
+from omegaconf import ListConfig, OmegaConf
+from omegaconf.errors import InterpolationResolutionError, OmegaConfBaseException
 
-from dpnlab.commands.common import JobState
-from dpnlab.commands.demo import demo_entry
-from dpnlab.commands.sweep import SweepSummary, report_sweep
-from dpnlab.commands.train import train_entry
+# Only what parsing and validating the user's input needs (the config, the signal guard) is
+# imported here. A command's own module (torch, MLflow, pandas under it) is imported by the
+# dispatch below, once the input has passed: a bad value fails fast (`dpnlab train eta=-1`
+# in about a second), before any of them loads. This is the one place dpnlab imports late.
+from dpnlab.commands.guard import deferred_signals, interrupted_line, signal_handlers
+from dpnlab.config import ConfigError, validate
 
 USAGE = """usage: dpnlab <command> [hydra overrides...]
 
@@ -45,7 +56,6 @@ DEMO_DIR = "runs/hydra/${now:%Y-%m-%d}/${now:%H-%M-%S}-demo-${task.name}-${demo.
 
 
 def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
     try:
         return version("dpnlab")
     except PackageNotFoundError:
@@ -54,8 +64,15 @@ def _version() -> str:
 
 # ---------------------------------------------------------------------------------- dispatch
 _CONF = "pkg://dpnlab_conf"
-train_app = hydra.main(version_base=None, config_path=_CONF, config_name="config")(train_entry)
-demo_app = hydra.main(version_base=None, config_path=_CONF, config_name="config")(demo_entry)
+#: the Hydra commands' job functions, "module:function": imported once the overrides passed
+HYDRA = {"train": "dpnlab.commands.train:train_entry", "sweep": "dpnlab.commands.train:train_entry",
+         "demo": "dpnlab.commands.demo:demo_entry"}
+
+
+def _command(ref: str):
+    """The function ``"module:function"`` names, its module imported now (see the imports above)."""
+    module, func = ref.split(":")
+    return getattr(importlib.import_module(module), func)
 
 
 def _one_line(text: str) -> str:
@@ -87,11 +104,6 @@ def preflight(overrides: list[str], multirun: bool = False) -> str | None:
     An unknown option of a config group gets Hydra's message on one line, with the available
     options. Returns the error line, or None.
     """
-    import itertools
-
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
-
     for item in overrides:
         if item.split("=", 1)[0].strip() == "" and "=" in item:
             return f"override {item!r} has no key (key=value)"
@@ -148,11 +160,6 @@ def _check_composed(overrides: list[str], first: bool) -> str | None:
     """Compose ``overrides`` and validate the result: the error line, or None. ``first``: the
     first combination, whose composition errors are reported; for later ones a composition
     error is left to Hydra (it is not what this check looks for)."""
-    from hydra import compose, initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.errors import HydraException, MissingConfigException
-    from omegaconf.errors import OmegaConfBaseException
-
     GlobalHydra.instance().clear()
     try:
         with initialize_config_module(config_module="dpnlab_conf", version_base=None):
@@ -175,9 +182,6 @@ def _check_composed(overrides: list[str], first: bool) -> str | None:
 def _invalid(cfg) -> str | None:
     """What :func:`dpnlab.config.validate` (the job's own check) says of the composed config;
     None where it needs what only a Hydra job knows (``${hydra:...}``: the job checks it)."""
-    from omegaconf import ListConfig, OmegaConf
-
-    from dpnlab.config import ConfigError, validate
     seeds = OmegaConf.select(cfg, "seeds", throw_on_missing=False)
     if seeds is not None and not isinstance(seeds, ListConfig):
         return f"seeds: must be a list of seeds, e.g. seeds=[0,1,2] (one seed: seed={seeds}), got {seeds!r}"
@@ -192,8 +196,6 @@ def _unresolvable(cfg) -> str | None:
     """An interpolation that cannot be resolved (an unset ``${oc.env:VAR}``), named by its key.
     Hydra would fail on it later with a long traceback, or while making the run dir's name.
     ``${hydra:...}`` is only known inside a Hydra job: left to the job."""
-    from omegaconf import OmegaConf
-    from omegaconf.errors import InterpolationResolutionError
     try:
         OmegaConf.to_container(cfg, resolve=True)
     except InterpolationResolutionError as err:
@@ -211,8 +213,7 @@ def _quote_hint(overrides: list[str]) -> str:
     return ""
 
 
-def _run_hydra(app, argv: list[str], job_name: str) -> int:
-    JobState.started = False
+def _run_hydra(job_name: str, argv: list[str]) -> int:
     if any(a in ("-v", "--verbose") for a in argv):   # libraries' log lines on the terminal too (dpnlab.logs)
         # first: after an option such as `--cfg job`, Hydra's argparse takes no more overrides
         argv = ["++hydra.job_logging.filters.terminal.everything=true",
@@ -232,7 +233,13 @@ def _run_hydra(app, argv: list[str], job_name: str) -> int:
         # all of it in <sweep dir>/multirun.log (conf/hydra/hydra_logging/dpnlab.yaml)
         rest = ["hydra/hydra_logging=dpnlab", *rest]
     sys.argv = [f"dpnlab {job_name}", *flags, f"hydra.job.name={job_name}", *rest]
-    SweepSummary.sweep_dir = None
+    # the input passed: now the command's modules (torch, MLflow) load
+    JobState = _command("dpnlab.commands.common:JobState")
+    sweep = importlib.import_module("dpnlab.commands.sweep")
+    SweepSummary, report_sweep = sweep.SweepSummary, sweep.report_sweep
+    app = hydra.main(version_base=None, config_path=_CONF, config_name="config")(_command(HYDRA[job_name]))
+    JobState.started = False
+    SweepSummary.sweep_dir, SweepSummary.failed = None, 0
     try:
         app()
     except SystemExit as e:
@@ -246,7 +253,6 @@ def _run_hydra(app, argv: list[str], job_name: str) -> int:
         return 2 if code == 1 and not JobState.started else code
     except KeyboardInterrupt:   # Ctrl-C / SIGTERM during a sweep: its jobs' runs and its parent end KILLED
         if SweepSummary.sweep_dir is not None:
-            from dpnlab.commands.guard import deferred_signals
             with deferred_signals():
                 report_sweep(SweepSummary.sweep_dir, interrupted=True)
         raise
@@ -260,7 +266,6 @@ def _run_hydra(app, argv: list[str], job_name: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Dispatch; Ctrl-C and SIGTERM anywhere end in one line and exit 130 / 143 (see guard)."""
-    from dpnlab.commands.guard import interrupted_line, signal_handlers
     try:
         with signal_handlers():
             return _main(list(sys.argv[1:] if argv is None else argv))
@@ -282,23 +287,19 @@ def _main(argv: list[str]) -> int:
         return 0
     cmd, rest = argv[0], argv[1:]
     if cmd == "train":
-        return _run_hydra(train_app, rest, "train")
+        return _run_hydra("train", rest)
     if cmd == "sweep":
-        SweepSummary.failed = 0
-        code = _run_hydra(train_app, ["--multirun", *rest], "sweep")
-        return code or (1 if SweepSummary.failed else 0)
+        code = _run_hydra("sweep", ["--multirun", *rest])
+        return code or (1 if _command("dpnlab.commands.sweep:SweepSummary").failed else 0)
     if cmd == "demo":   # `mode=human` and `out=FILE` are short for demo.mode / demo.out
         rest = [f"demo.{a}" if a.split("=", 1)[0] in ("mode", "out") else a for a in rest]
         if not any(a.split("=", 1)[0] == "hydra.run.dir" for a in rest):   # its log, not a run's dir
             rest = [*rest, f"hydra.run.dir={DEMO_DIR}"]
-        return _run_hydra(demo_app, rest, "demo")
+        return _run_hydra("demo", rest)
     if cmd == "ui":
-        from dpnlab.commands.ui import ui
-        return ui(rest)
+        return _command("dpnlab.commands.ui:ui")(rest)
     if cmd in PLAIN:   # commands with key=value arguments of their own (no Hydra job)
-        import importlib
-        module, func = PLAIN[cmd].split(":")
-        return getattr(importlib.import_module(module), func)(rest)
+        return _command(PLAIN[cmd])(rest)
     print(f"dpnlab: error: unknown command {cmd!r}\n\n{USAGE}", file=sys.stderr)
     return 2
 

@@ -13,8 +13,12 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
+import dpnlab_tasks  # noqa: F401  (registers the gymnasium ids check_task_kwargs looks up)
+import gymnasium as gym
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
+
+from dpnlab.errors import ConfigError
 
 TASK_META_KEYS = ("name", "env_id", "experiment")
 
@@ -28,10 +32,6 @@ def seed_tag(seed: Any, seeds: Any = None) -> str:
 
 
 OmegaConf.register_new_resolver("seed_tag", seed_tag, replace=True)   # conf/config.yaml: hydra.run.dir
-
-
-class ConfigError(ValueError):
-    """A user-facing, one-line configuration problem (the CLI exits with code 2)."""
 
 
 @dataclass
@@ -207,16 +207,77 @@ def validate(cfg: DictConfig | dict) -> Config:
     _check(c.device == "auto" or c.device.split(":")[0] in ("cpu", "cuda", "mps"), "device",
            "must be auto, cpu, cuda, cuda:N or mps", c.device)
     check_task_kwargs(c.task)
-    from dpnlab.preflight_checks import check_values  # contradictions between keys, seed range, store URI
-    check_values(c)
+    check_values(c)   # contradictions between keys, seed range, store URI
     return c
+
+
+SEED_MAX = 2**32 - 1          # numpy's legacy seeding and gymnasium's reset seeds stop here
+# algo.family → (name without dueling, name with dueling); None: no dueling variant exists
+NAMES: dict[str, tuple[str, str | None]] = {"dpn": ("dpn", "ddpn"), "dqn": ("dqn", "dueling_dqn"),
+                                            "supervised": ("supervised", None), "random": ("random", None)}
+SCHEMES = {"sqlite", "http", "https", "file", "postgresql", "mysql", "mssql", "databricks"}
+
+
+# ---------------------------------------------------------------------------------- contradictions
+def check_values(c: Config) -> None:
+    """Contradictions and ranges that need only the config."""
+    if not 0 <= c.seed <= SEED_MAX:
+        raise ConfigError(f"seed: must be in [0, 2**32 - 1], got {c.seed}")
+    if c.seeds is not None:
+        check_seeds(list(c.seeds))
+    check_algo_name(c.algo.name, c.algo.family, c.algo.dueling, c.learn.update_every)
+    if c.init.demo_file and c.init.name != "demo":
+        raise ConfigError(f"init.demo_file: given ({c.init.demo_file}) but init={c.init.name}: "
+                          "add init=demo to learn from it")
+    uri = c.tracking.uri
+    if uri:
+        scheme = uri.split("://", 1)[0].split("+", 1)[0].lower() if "://" in uri else ""
+        if scheme not in SCHEMES:
+            raise ConfigError(f"tracking.uri: {uri!r} is not a store MLflow can open "
+                              "(sqlite:///<abs path>, http(s)://host:port, postgresql://...)")
+        if scheme == "sqlite" and uri.removeprefix("sqlite://").strip("/").split("?")[0] in ("", ":memory:"):
+            raise ConfigError(f"tracking.uri: {uri} keeps the run in memory and loses it at exit: "
+                              "use a file, sqlite:///<abs path>")
+
+
+def check_seeds(seeds: list[int]) -> None:
+    """``seeds=[...]``: a non-empty list of distinct seeds in numpy's range (each is a run of its own)."""
+    if not seeds:
+        raise ConfigError("seeds: an empty list: give at least one seed (or leave seeds unset and use seed=)")
+    bad = [s for s in seeds if not 0 <= s <= SEED_MAX]
+    if bad:
+        raise ConfigError(f"seeds: must be in [0, 2**32 - 1], got {bad[0]}")
+    dup = sorted({s for s in seeds if seeds.count(s) > 1})
+    if dup:
+        raise ConfigError(f"seeds: seed {dup[0]} appears twice (each seed is one run)")
+
+
+def check_algo_name(name: str, family: str, dueling: bool, update_every: str) -> None:
+    """A run is filed under ``algo.name``: for the built-in families it must be what runs.
+
+    The name is ``family`` + ``dueling`` (``dpn``/``ddpn``, ``dqn``/``dueling_dqn``, ...), or that
+    with the schedule it claims (``dqn_episode``: then ``learn.update_every`` must be episode).
+    We reject rather than derive: ``algo.name=x`` and ``algo=dqn algo.dueling=true`` are both
+    a user's stated intent that contradicts the rest, and a silently rewritten name is as
+    misleading as a wrong one. Families from outside dpnlab (a module on ``hydra.searchpath``)
+    name themselves."""
+    if family not in NAMES:
+        return
+    plain, duel = NAMES[family]
+    if dueling and duel is None:
+        raise ConfigError(f"algo.dueling: algo.family={family} has no dueling variant, got true")
+    expected = duel if dueling else plain
+    if name in (expected, f"{expected}_{update_every}"):
+        return
+    base, _, schedule = name.rpartition("_")
+    if base == expected and schedule in ("step", "episode", "iteration"):
+        raise ConfigError(f"algo.name: {name!r} names the {schedule} schedule but learn.update_every={update_every}")
+    raise ConfigError(f"algo.name: {name!r} is not what runs: algo.family={family} with "
+                      f"algo.dueling={str(dueling).lower()} is {expected} (use algo={expected})")
 
 
 def check_task_kwargs(task: TaskConfig) -> None:
     """Unknown task keys are caught against the env constructor's signature (no env is built)."""
-    import dpnlab_tasks  # noqa: F401  (registers the ids)
-    import gymnasium as gym
-
     try:
         spec = gym.spec(task.env_id)
     except gym.error.Error:

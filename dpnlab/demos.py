@@ -22,14 +22,11 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from dpnlab.errors import DemoError
 from dpnlab.memory import Batch
 
 FORMAT_VERSION = 1
 KEYS = ("obs", "actions", "rewards", "next_obs", "terminated")
-
-
-class DemoError(ValueError):
-    """A demonstration file that cannot be used; one line naming the file."""
 
 
 Chooser = Callable[[gym.Env, np.random.Generator], int]

@@ -14,14 +14,12 @@ from typing import Any
 
 import numpy as np
 
+from dpnlab.errors import InputError  # noqa: F401  (re-exported: the commands' input errors)
+
 TARGETS = ("action", "margin")   # gradcam: what the heat map explains (see :func:`gradcam_maps`)
 # margin by default: the raw output of Q/P carries a level shared by all actions, which cannot change
 # the greedy choice and which Grad-CAM (positive evidence only) turns into blank maps (seen on DQN/DDPN)
 DEFAULT_TARGET = "margin"
-
-
-class InputError(Exception):
-    """A problem with the user's input: one line, exit code 2, nothing written."""
 
 
 def to_rgb(image: np.ndarray) -> np.ndarray:

@@ -31,9 +31,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dpnlab.agents import dpn, dqn
+from dpnlab.envs import episode_seed, make_env
 from dpnlab.metrics import Diverged, episode_outcome
 from dpnlab.precision import resolve_stack
+from dpnlab.seed_envs import SeedEnvs, wants_processes
+from dpnlab.stacked import StackedAgents, stackable
 
 if TYPE_CHECKING:
     from dpnlab.loop import Run
@@ -49,19 +51,10 @@ def new_timers() -> dict:
     return {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0, "outcomes": []}
 
 
-def stackable(run: Run) -> bool:
-    """Whether a seed's updates can run in the stacked pass: the plain DQN/DPN agents (the
-    baselines' own ``update`` differs) under Algorithm 1's schedules (not DQN's per-step one)."""
-    return type(run.agent) in (dqn.Agent, dpn.Agent) and run.cfg.learn.update_every != "step"
-
-
 class Group:
     """S runs of one configuration (different seeds) advanced together."""
 
     def __init__(self, runs: Sequence[Run], precision: str = "fp32", processes: bool | None = None):
-        from dpnlab.loop import make_env
-        from dpnlab.seed_envs import SeedEnvs, wants_processes
-
         self.runs = list(runs)
         self.S = len(self.runs)
         self.cfg = self.runs[0].cfg               # what the seeds share (their own cfg differs in seed only)
@@ -69,8 +62,7 @@ class Group:
         self.precision = precision
         self.stacked = None
         stack = resolve_stack(self.cfg.learn.stack, self.runs[0].device, precision)
-        if all(stackable(r) for r in self.runs) and stack != "off" and (self.S > 1 or precision != "fp32"):
-            from dpnlab.stacked import StackedAgents
+        if all(stackable(r.agent, r.cfg) for r in self.runs) and stack != "off" and (self.S > 1 or precision != "fp32"):
             self.stacked = StackedAgents([r.agent for r in self.runs], precision=precision, forward=stack)
         elif precision != "fp32":
             raise ValueError("precision: bf16 runs in the stacked Algorithm-1 update only")
@@ -235,7 +227,6 @@ class Group:
         """One iteration of every live seed: M episodes (updating per episode/step/iteration),
         the greedy evaluation, the metrics. Seed index → its metrics, or its :class:`Diverged`
         (numbered with the iteration it happened in)."""
-        from dpnlab.loop import episode_seed
         cfg = self.cfg
         idx = self.live()
         timers = {i: new_timers() for i in idx}

@@ -16,51 +16,26 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import dpnlab_tasks  # noqa: F401  (registers the gymnasium ids)
 import gymnasium as gym
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 from dpnlab import demos
 from dpnlab.agents import agent_class
 from dpnlab.config import Config, ConfigError
-from dpnlab.group import stackable
+from dpnlab.envs import episode_seed, make_env, resolve_device  # noqa: F401  (re-exported: the run's env)
+from dpnlab.group import Group
 from dpnlab.memory import Memory
 from dpnlab.metrics import Diverged, check_divergence, iteration_metrics, outcome_metrics
 from dpnlab.precision import resolve_precision, resolve_stack
+from dpnlab.stacked import stackable
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = 1
 CHECKPOINT_KEYS = ("format", "algo", "env_id", "config", "n_actions", "run_id", "agent", "memory", "loop")
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        if torch.cuda.is_available():
-            return torch.device("cuda")
-        if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available():
-            return torch.device("mps")
-        return torch.device("cpu")
-    dev = torch.device(name)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device: {name!r} requested but CUDA is not available (use device=auto or cpu)")
-    return dev
-
-
-def make_env(cfg: Config, render_mode: str | None = None) -> gym.Env:
-    """The task's env, truncated after T steps; bad task parameters become ConfigError lines."""
-    try:
-        return gym.make(cfg.task.env_id, max_episode_steps=cfg.learn.steps, render_mode=render_mode,
-                        disable_env_checker=True, **cfg.task.kwargs)
-    except (ValueError, TypeError) as err:
-        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise ConfigError(msg if msg.startswith("task.") else f"task.{msg}") from None
-
-
-def episode_seed(seed: int, stream: int, episode: int) -> int:
-    return int(np.random.SeedSequence([seed, stream, episode]).generate_state(1)[0])
 
 
 def demonstrations(cfg: Config, env: gym.Env, root: Path):
@@ -118,9 +93,9 @@ class Run:
         self._group = None
 
     def _precision(self) -> str:
-        """``learn.precision`` for this run: bf16 needs the stacked update (dpnlab.group.stackable)."""
+        """``learn.precision`` for this run: bf16 needs the stacked update (dpnlab.stacked.stackable)."""
         wanted = self.cfg.learn.precision
-        if stackable(self):
+        if stackable(self.agent, self.cfg):
             precision = resolve_precision(wanted, self.device)
             resolve_stack(self.cfg.learn.stack, self.device, precision)   # a contradiction fails here, before any run
             return precision
@@ -135,7 +110,6 @@ class Run:
     def group(self):
         """This run alone as a :class:`dpnlab.group.Group` (made once: it holds the env stepper)."""
         if self._group is None:
-            from dpnlab.group import Group
             self._group = Group([self], precision=self.precision)
         return self._group
 
@@ -207,7 +181,6 @@ class Run:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self, run_id: str | None) -> dict:
-        from omegaconf import OmegaConf
         return {"format": CHECKPOINT_FORMAT, "algo": self.cfg.algo.name, "env_id": self.cfg.task.env_id,
                 "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)),
                 "n_actions": self.n_actions, "task": self.cfg.task.kwargs, "run_id": run_id,

@@ -18,6 +18,7 @@ import math
 import torch
 
 from dpnlab import targets
+from dpnlab.errors import Diverged  # noqa: F401  (re-exported: raised here)
 from dpnlab.memory import Memory
 
 #: what an env reports in ``info`` at an episode's last step (tasks/: reacher, cloth) → the
@@ -43,14 +44,6 @@ def outcome_metrics(prefix: str, outcomes: list[dict[str, float]]) -> dict[str, 
         return {}
     names = set(outcomes[0]).intersection(*outcomes[1:])
     return {f"{prefix}/{n}": sum(o[n] for o in outcomes) / len(outcomes) for n in sorted(names)}
-
-
-class Diverged(RuntimeError):
-    """Learning blew up: NaN/inf or exploding values. Carries the reason for the run's tag."""
-
-    def __init__(self, reason: str, iteration: int | None = None):
-        super().__init__(reason)
-        self.reason, self.iteration = reason, iteration
 
 
 def check_divergence(metrics: dict[str, float], limit: float) -> None:

@@ -19,8 +19,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from dpnlab import console, report_data
+from dpnlab.commands.common import read_parent
 from dpnlab.config import ConfigError, ReportConfig
-from dpnlab.report_data import METRIC_KEYS
+from dpnlab.report_data import METRIC_KEYS, summarize
+from dpnlab.report_figures import FIGURES, notes
+from dpnlab.tracking import Tracker, default_uri, git_commit, runs_root, sqlite_path
 
 if TYPE_CHECKING:   # pandas, matplotlib, scipy, mlflow are imported once the arguments are good
     import pandas as pd
@@ -101,7 +105,6 @@ def _defaults() -> dict[str, dict]:
 
 # ---------------------------------------------------------------------------------- selection
 def _client(uri: str):
-    from dpnlab.tracking import Tracker, sqlite_path
     db = sqlite_path(uri)
     if db is not None and not db.is_file():   # MlflowClient would create an empty store here
         raise ConfigError(f"tracking.uri: no MLflow store at {db}")
@@ -123,7 +126,6 @@ def _search(client, experiment_ids: list[str], filter_string: str) -> list:
 
 def _sweep_parent(value: str) -> str | None:
     """``report.sweep`` given as a sweep dir: its parent run id (``parent.json``)."""
-    from dpnlab.commands.common import read_parent
     parent = read_parent(Path(value)) if Path(value).is_dir() else None
     return parent["run_id"] if parent else None
 
@@ -232,7 +234,6 @@ def split_by(runs: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
 def prepare(runs: pd.DataFrame, keys: list[str] | None = None,
             dedupe_keys: list[str] | None = None) -> tuple[pd.DataFrame, list[str]]:
     """:func:`dpnlab.report_data.prepare` with a bad ``report.by`` key as a ConfigError."""
-    from dpnlab import report_data
     try:
         return report_data.prepare(runs, keys or [], dedupe_keys)
     except ValueError as err:
@@ -264,7 +265,6 @@ def check_out(out: Path) -> None:
 def _out_dir(cfg: ReportConfig) -> Path:
     if cfg.out:
         return Path(cfg.out)
-    from dpnlab.tracking import runs_root
     base = runs_root() / "reports" / time.strftime("%Y%m%d-%H%M%S")
     out, n = base, 1
     while out.exists():
@@ -282,7 +282,6 @@ def selection_text(opts: Options) -> dict[str, str]:
 def write(out: Path, runs: pd.DataFrame, metrics: pd.DataFrame, summary: pd.DataFrame, opts: Options,
           warnings: list[str] = ()) -> list[Path]:
     """The figures and the two summary files into ``out``; returns the paths written."""
-    from dpnlab.report_figures import FIGURES, notes
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for name, draw in FIGURES.items():
@@ -310,7 +309,6 @@ def write(out: Path, runs: pd.DataFrame, metrics: pd.DataFrame, summary: pd.Data
 
 def log_report(opts: Options, out: Path, n_runs: int) -> str:
     """A run of its own in the experiment ``reports`` holding every file of ``out``."""
-    from dpnlab.tracking import Tracker, git_commit
     tracker = Tracker(opts.uri, REPORTS, opts.artifacts)
     params = selection_text(opts) | {"runs": str(n_runs), "out": str(out.resolve())}
     run_id = tracker.start(f"report-{out.name}", params, {"dpnlab.kind": "report", "git_commit": git_commit(),
@@ -328,7 +326,6 @@ def _print_summary(summary: pd.DataFrame) -> None:
     """A short terminal table (the full one is summary.md): one line per group."""
     import pandas as pd
 
-    from dpnlab import console
     pm = lambda m, sd: "" if pd.isna(m) else f"{m:+.4g}" + ("" if pd.isna(sd) else f" ± {sd:.2g}")
     rows = []
     for r in summary.to_dict("records"):
@@ -354,7 +351,6 @@ def collect(opts: Options, dedupe_keys: list[str] | None = None) -> tuple[Any, p
     """Store, selection, the two tables, grouped (:func:`prepare`): (client, runs, metrics,
     warnings). Every problem of the user's input is a ConfigError, raised before anything is
     written."""
-    from dpnlab.tracking import default_uri
     opts.uri = opts.uri or default_uri()
     client = _client(opts.uri)
     selected = select(client, opts)
@@ -380,13 +376,11 @@ def main(argv: list[str]) -> int:
     except ConfigError as err:
         print(f"dpnlab: error: {err}", file=sys.stderr)
         return 2
-    from dpnlab.report_data import summarize
     warn(warnings)
     summary = summarize(runs, metrics, opts.report.threshold)
     out = _out_dir(opts.report)
     write(out, runs, metrics, summary, opts, warnings)
     run_id = log_report(opts, out, len(runs))
     _print_summary(summary)
-    from dpnlab import console
     console.console.print(f"report: {out}\nMLflow run {run_id} in experiment '{REPORTS}' at {opts.uri}")
     return 0

@@ -1,14 +1,14 @@
 """Pictures of a policy from a run's checkpoint: frame strips and GIFs of a greedy episode (the
 paper's Figs. 4, 8, 10) and Grad-CAM heat maps of the chosen actions (Fig. 12).
 
-``dpnlab rollout run=<MLflow run id | run dir | checkpoint file>`` and ``dpnlab gradcam run=...``
-(:func:`main`, :func:`gradcam_main`) load the checkpoint the way ``resume=`` does
-(:func:`dpnlab.commands.train.resolve_resume`: same lookup, same config rebuilt from the
-checkpoint), build only the env and the agent (no memory, no demonstrations: nothing else is
-needed to act, and ``init=demo`` runs would otherwise record demos again), play one greedy
-episode and write the pictures under ``<run dir>/rollout/``. The same files are logged as
-artifacts of the run's MLflow run under ``figures/``, without touching its status: a FINISHED
-run stays FINISHED (``Tracker.attach`` would mark it RUNNING, so it is not used).
+``dpnlab rollout run=<MLflow run id | run dir | checkpoint file>`` and ``dpnlab gradcam
+run=...`` (:func:`main`, :func:`gradcam_main`) load the checkpoint the way ``resume=`` does
+(:mod:`dpnlab.runs`: the same lookup, the same config rebuilt from the checkpoint), build only
+the env and the agent (no memory, no demonstrations: nothing else is needed to act, and
+``init=demo`` runs would otherwise record demos again), play one greedy episode and write the
+pictures under ``<run dir>/rollout/``. The same files are logged as artifacts of the run's
+MLflow run under ``figures/``, without touching its status: a FINISHED run stays FINISHED
+(``Tracker.attach`` would mark it RUNNING, so it is not used).
 
 Every frame carries its step and step reward, drawn with PIL onto a banner above the picture
 (:func:`annotate`), so the strip PNG is the annotated frames side by side, pixel for pixel, and
@@ -28,7 +28,21 @@ from pathlib import Path
 
 import numpy as np
 
+from dpnlab import runs
+from dpnlab.agents import agent_class
 from dpnlab.config import Config, ConfigError
+from dpnlab.envs import episode_seed, make_env, resolve_device
+from dpnlab.figures import (  # noqa: F401  (the pictures' names, reached from here by the tests and callers)
+    GIF_MS,
+    STRIP_GAP,
+    annotate,
+    frame_label,
+    save_gif,
+    save_png,
+    save_strip,
+    strip_image,
+    strip_steps,
+)
 from dpnlab.gradcam import (  # noqa: F401  (import_gradcam: the tests reach it from here)
     DEFAULT_TARGET,
     TARGETS,
@@ -39,34 +53,13 @@ from dpnlab.gradcam import (  # noqa: F401  (import_gradcam: the tests reach it 
     last_conv,
     overlay,
 )
-from dpnlab.gradcam import to_rgb as _rgb
+from dpnlab.tracking import Tracker, default_uri, sqlite_path
 
 # the keys (key=value) each command takes
 KEYS = ("run", "tracking.uri", "seed", "out", "frames", "threads", "device")
 GRADCAM_KEYS = (*KEYS, "target")
-GIF_MS = 400          # per frame: slow enough to read the reward on each
-STRIP_GAP = 4         # px of white between the strip's frames
 GRID_COLS = 6         # Grad-CAM grid: columns
 GRID_SCALE = 3        # Grad-CAM grid: nearest-neighbour upscaling of the 84 px observations
-
-
-# ---------------------------------------------------------------------------- the old strip
-def save_strip(frames, path: Path, title: str) -> Path:
-    """Frames side by side with their step numbers (like the paper's Figs. 8 and 10)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    n = len(frames)
-    fig, axes = plt.subplots(1, n, figsize=(1.6 * n, 1.9), squeeze=False)
-    for k, (ax, f) in enumerate(zip(axes[0], frames)):
-        ax.imshow(f.squeeze(), cmap="gray" if f.ndim == 2 or f.shape[-1] == 1 else None)
-        ax.set_title(f"{k}", fontsize=8)
-        ax.axis("off")
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
 
 
 # ---------------------------------------------------------------------------- arguments
@@ -108,21 +101,17 @@ class Loaded:
 
 def load_run(target: str, uri: str | None = None) -> Loaded:
     """The checkpoint named by ``target`` (MLflow run id, run dir or checkpoint file) and the
-    config it was trained with, through :func:`~dpnlab.commands.train.resolve_resume` (so the
-    lookup and the config rebuild are the ones ``resume=`` uses, not a copy of them).
+    config it was trained with, through :func:`dpnlab.runs.load` (so the lookup and the config
+    rebuild are the ones ``resume=`` uses, not a copy of them).
 
     The tracking URI, unless given: the one the run was logged to (``job.json`` in its dir, else
     the checkpoint's ``tracking.uri``), else the default store. The run must exist there, since
     its artifacts go to it.
     """
-    from dpnlab.commands.train import resolve_resume
-    from dpnlab.tracking import default_uri, sqlite_path
 
     _refuse_group(Path(target))
-    ask = Config()
-    ask.resume, ask.tracking.uri = target, uri
     try:
-        cfg, state = resolve_resume(ask, [])
+        cfg, state = runs.load(target, uri)
     except ConfigError as err:   # its messages name the key `resume`: here it is `run`
         msg = str(err)
         raise InputError("run:" + msg.removeprefix("resume:") if msg.startswith("resume:") else msg) from None
@@ -167,8 +156,6 @@ def build_agent(cfg: Config, state: dict):
     """The checkpoint's agent, with its weights, and nothing else of :class:`dpnlab.loop.Run`."""
     import torch
 
-    from dpnlab.agents import agent_class
-    from dpnlab.loop import make_env, resolve_device
     torch.set_num_threads(cfg.threads)
     env = make_env(cfg)
     try:
@@ -195,13 +182,11 @@ class Episode:
 def episode_seed_for(cfg: Config, seed: int | None) -> int:
     """The reset seed: by default that of the strip ``dpnlab train`` logs (stream 2 of the run's
     seed), so the two show the same episode; ``seed=N`` replaces the run's seed in it."""
-    from dpnlab.loop import episode_seed
     return episode_seed(cfg.seed if seed is None else seed, 2, 0)
 
 
 def play_greedy(cfg: Config, agent, seed: int) -> Episode:
     """At most T greedy steps (``render_mode="rgb_array"``), recording frames, inputs, actions, rewards."""
-    from dpnlab.loop import make_env
     env = make_env(cfg, render_mode="rgb_array")
     ep = Episode(seed=seed)
     try:
@@ -221,67 +206,6 @@ def play_greedy(cfg: Config, agent, seed: int) -> Episode:
     return ep
 
 
-# ---------------------------------------------------------------------------- drawing
-def frame_label(step: int, reward: float | None) -> str:
-    """The text on frame ``step``: the reward the step into it paid (none for the reset frame)."""
-    return f"t={step}  start" if reward is None else f"t={step}  r={reward:+.3f}"
-
-
-def _font(size: int):
-    from PIL import ImageFont
-    try:
-        return ImageFont.load_default(size=size)
-    except (TypeError, OSError):   # Pillow without FreeType: the fixed bitmap font
-        return ImageFont.load_default()
-
-
-def annotate(image: np.ndarray, text: str) -> np.ndarray:
-    """``image`` (HxW, HxWx1 or HxWx3 uint8) as RGB under a light banner holding ``text``;
-    the banner's height scales with the image so the label stays readable at any render size."""
-    from PIL import Image, ImageDraw
-    rgb = _rgb(image)
-    h, w = rgb.shape[:2]
-    band = max(12, h // 10)
-    out = Image.new("RGB", (w, h + band), (235, 235, 235))
-    out.paste(Image.fromarray(rgb), (0, band))
-    ImageDraw.Draw(out).text((3, band // 2), text, fill=(0, 0, 0), font=_font(max(8, int(band * 0.7))), anchor="lm")
-    return np.asarray(out)
-
-
-def strip_steps(n_frames: int, max_frames: int) -> list[int]:
-    """Which frames the strip shows: all, or ``max_frames`` spread evenly (first and last kept)."""
-    if n_frames <= max_frames:
-        return list(range(n_frames))
-    return sorted(set(np.linspace(0, n_frames - 1, max_frames).round().astype(int).tolist()))
-
-
-def strip_image(tiles: Sequence[np.ndarray], title: str) -> np.ndarray:
-    """Equal-sized tiles side by side, :data:`STRIP_GAP` px apart, under a title banner."""
-    from PIL import Image, ImageDraw
-    h, w = tiles[0].shape[:2]
-    band = max(14, h // 12)
-    out = Image.new("RGB", (len(tiles) * w + (len(tiles) - 1) * STRIP_GAP, h + band), (255, 255, 255))
-    for k, tile in enumerate(tiles):
-        out.paste(Image.fromarray(tile), (k * (w + STRIP_GAP), band))
-    ImageDraw.Draw(out).text((3, band // 2), title, fill=(0, 0, 0), font=_font(max(8, int(band * 0.7))), anchor="lm")
-    return np.asarray(out)
-
-
-def save_gif(tiles: Sequence[np.ndarray], path: Path) -> Path:
-    """An endlessly looping GIF, one tile per :data:`GIF_MS`. Tiles must differ from their
-    neighbours (the step number does that): Pillow merges identical consecutive frames."""
-    from PIL import Image
-    images = [Image.fromarray(t) for t in tiles]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=GIF_MS, loop=0)
-    return path
-
-
-def _save_png(image: np.ndarray, path: Path) -> Path:
-    from PIL import Image
-    Image.fromarray(image).save(path)
-    return path
-
-
 def _title(cfg: Config, what: str) -> str:
     return f"{what} - {cfg.task.name} {cfg.algo.name} eta={cfg.eta:g} seed={cfg.seed}"
 
@@ -293,7 +217,6 @@ def _prepare(argv: Sequence[str], keys: Sequence[str]) -> tuple[dict[str, str], 
     if "threads" in args:
         loaded.cfg.threads = int(args["threads"])
     if args.get("device"):   # a run trained on cuda, looked at on a laptop: device=cpu
-        from dpnlab.loop import resolve_device
         loaded.cfg.device = args["device"]
         try:
             resolve_device(args["device"])
@@ -307,7 +230,6 @@ def _prepare(argv: Sequence[str], keys: Sequence[str]) -> tuple[dict[str, str], 
 
 def _log(loaded: Loaded, files: dict[str, list[Path]]) -> None:
     """Artifacts of the existing run (``{artifact dir: files}``); its status is left as it is."""
-    from dpnlab.tracking import Tracker
     tracker = Tracker(loaded.uri, loaded.cfg.tracking.experiment or loaded.cfg.task.experiment,
                       loaded.cfg.tracking.artifacts)
     tracker.run_id = loaded.run_id    # not attach(): that would set the run RUNNING
@@ -340,7 +262,7 @@ def _rollout(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path
     shown = strip_steps(len(tiles), int(args.get("frames", 12)))
     title = _title(loaded.cfg, f"greedy episode, mean step reward {np.mean(ep.rewards):+.3f}")
     out.mkdir(parents=True, exist_ok=True)
-    strip = _save_png(strip_image([tiles[k] for k in shown], title), out / "rollout_strip.png")
+    strip = save_png(strip_image([tiles[k] for k in shown], title), out / "rollout_strip.png")
     gif = save_gif(tiles, out / "rollout.gif")
     record = out / "rollout.json"
     record.write_text(json.dumps({"run_id": loaded.run_id, "checkpoint": loaded.state["path"],
@@ -365,7 +287,7 @@ def _gradcam(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path
     out.mkdir(parents=True, exist_ok=True)
     stem = "gradcam" if target == DEFAULT_TARGET else f"gradcam_{target}"   # both kinds can sit side by side
     (out / stem).mkdir(exist_ok=True)
-    steps = [_save_png(im, out / stem / f"{stem}_t{k:02d}.png") for k, im in enumerate(overlays)]
+    steps = [save_png(im, out / stem / f"{stem}_t{k:02d}.png") for k, im in enumerate(overlays)]
     shown = strip_steps(len(overlays), int(args.get("frames", 12)))
     tiles = [annotate(np.kron(overlays[k], np.ones((GRID_SCALE, GRID_SCALE, 1), np.uint8)),
                       f"t={k} a={ep.actions[k]} r={ep.rewards[k]:+.3f}") for k in shown]
@@ -374,7 +296,7 @@ def _gradcam(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path
     rows = [r + [empty] * (len(rows[0]) - len(r)) for r in rows]
     grid_rows = [strip_image(r, _title(loaded.cfg, f"Grad-CAM ({target}) of the greedy action") if i == 0 else "")
                  for i, r in enumerate(rows)]
-    grid = _save_png(np.concatenate(grid_rows, axis=0), out / f"{stem}_grid.png")
+    grid = save_png(np.concatenate(grid_rows, axis=0), out / f"{stem}_grid.png")
     data = out / f"{stem}.npz"
     np.savez_compressed(data, maps=maps, observations=np.stack(ep.observations),
                         actions=np.asarray(ep.actions), rewards=np.asarray(ep.rewards), reset_seed=ep.seed,

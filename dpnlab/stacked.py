@@ -39,6 +39,7 @@ import copy
 import math
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
@@ -56,6 +57,15 @@ FORWARDS = ("vmap", "grouped")
 SIGNAL_CHUNK = dqn.SIGNAL_CHUNK  # rows per seed per no-grad pass over D, as in the single-seed path
 
 Params = dict[str, Tensor]
+
+if TYPE_CHECKING:
+    from dpnlab.config import Config
+
+
+def stackable(agent: object, cfg: Config) -> bool:
+    """Whether a seed's updates can run in the stacked pass: the plain DQN/DPN agents (the
+    baselines' own ``update`` differs) under Algorithm 1's schedules (not DQN's per-step one)."""
+    return type(agent) in (dqn.Agent, dpn.Agent) and cfg.learn.update_every != "step"
 
 
 def stack_batches(batches: Sequence[Batch]) -> Batch:

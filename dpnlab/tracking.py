@@ -21,37 +21,14 @@ from typing import TypeVar
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
+from dpnlab.stops import STORE, in_store_call, store_call  # noqa: F401  (re-exported)
+
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 RETRY_SECONDS = 120.0
 LOCK_SECONDS = 300.0
 RETRIES = {"count": 0}   # "database is locked" retries in this process (tests and diagnostics read it)
-
-# A stop (SIGINT/SIGTERM) must never be raised inside a store call: an exception thrown into
-# sqlalchemy mid-write leaves its connection holding sqlite's lock (kept alive by the
-# traceback), and every later write of the process then gets "database is locked" for minutes
-# (issue 18). dpnlab.commands.guard holds a signal that lands inside :func:`store_call` and
-# delivers it through ``STORE["deliver"]`` when the outermost call has returned; once a stop is
-# under way (``stop_by``) a busy store is retried until that deadline only.
-STORE: dict = {"depth": 0, "held": False, "deliver": None, "stop_by": None}
-
-
-@contextlib.contextmanager
-def store_call() -> Iterator[None]:
-    """A call into the MLflow store: a stop arriving inside waits until it has returned."""
-    STORE["depth"] += 1
-    try:
-        yield
-    finally:
-        STORE["depth"] -= 1
-        if STORE["depth"] == 0 and STORE["held"] and STORE["deliver"] is not None:
-            STORE["deliver"]()      # raises the held stop here, at a safe point
-
-
-def in_store_call() -> bool:
-    return STORE["depth"] > 0
-
 
 def runs_root() -> Path:
     """``<cwd>/runs`` as an absolute path: the default home of the store, artifacts and demos."""

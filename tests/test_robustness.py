@@ -229,7 +229,7 @@ def test_bad_input_of_demo_and_sweep(tmp_path, capsys, command, args, needles):
 
 
 def test_threads_above_the_cores_warns_with_the_number(tmp_path, capsys):
-    from dpnlab.preflight_checks import cores, warn_threads
+    from dpnlab.preflight import cores, warn_threads
     warn_threads(cores() + 3)
     err = capsys.readouterr().err
     assert f"threads={cores() + 3}" in err and f"{cores()} CPU cores" in err

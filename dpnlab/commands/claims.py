@@ -14,13 +14,15 @@ import sys
 import time
 from pathlib import Path
 
+from dpnlab import claims, console, report
 from dpnlab.config import ConfigError
+from dpnlab.report_data import GROUP, summarize
+from dpnlab.tracking import runs_root
 
 
 def _out_dir(out: str | None) -> Path:
     if out:
         return Path(out)
-    from dpnlab.tracking import runs_root
     base = runs_root() / "claims" / time.strftime("%Y%m%d-%H%M%S")
     path, n = base, 1
     while path.exists():
@@ -29,7 +31,6 @@ def _out_dir(out: str | None) -> Path:
 
 
 def main(argv: list[str]) -> int:
-    from dpnlab import report
     try:
         opts = report.parse_args(argv)
         if opts.report.out:
@@ -39,8 +40,6 @@ def main(argv: list[str]) -> int:
     except ConfigError as err:
         print(f"dpnlab: error: {err}", file=sys.stderr)
         return 2
-    from dpnlab import claims, console
-    from dpnlab.report_data import GROUP, summarize
     report.warn(warnings)
     summary = summarize(runs, metrics, keys=["experiment", *GROUP])
     table = claims.evaluate(summary)

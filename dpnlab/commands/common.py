@@ -12,8 +12,10 @@ from pathlib import Path
 
 from hydra.core.hydra_config import HydraConfig
 
+from dpnlab.runs import JOB  # noqa: F401  (written at a job's start: its MLflow run id, to mark killed jobs)
+from dpnlab.tracking import runs_root
+
 SUMMARY = "summary.json"   # a job's result, in its output dir (read by the sweep table)
-JOB = "job.json"           # written at a job's start: its MLflow run id (to mark killed jobs)
 
 
 class JobState:
@@ -30,7 +32,6 @@ def output_dir() -> Path:
     try:
         return Path(HydraConfig.get().runtime.output_dir)
     except ValueError:  # outside @hydra.main (Compose API in tests)
-        from dpnlab.tracking import runs_root
         return runs_root() / "jobs" / time.strftime("%Y%m%d-%H%M%S")
 
 

@@ -6,9 +6,13 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
+from dpnlab import demos
 from dpnlab.commands.common import JobState, fail
+from dpnlab.commands.guard import discard_own_dir
 from dpnlab.config import ConfigError, validate
 from dpnlab.demos import DemoError
+from dpnlab.loop import make_env
+from dpnlab.tracking import runs_root
 
 
 def demo_entry(dcfg: DictConfig) -> None:
@@ -18,10 +22,6 @@ def demo_entry(dcfg: DictConfig) -> None:
     be wasted on a bad ``out``); if saving still fails, the transitions go to a fallback file
     whose path is printed."""
     JobState.started = True
-    from dpnlab import demos
-    from dpnlab.commands.guard import discard_own_dir
-    from dpnlab.loop import make_env
-    from dpnlab.tracking import runs_root
     try:
         cfg = validate(dcfg)
         n = cfg.learn.demo_samples

@@ -1,25 +1,31 @@
 """A group job (``seeds=[...]``): its files, its seeds' configs, its resume.
 
-The training itself is :func:`dpnlab.commands.train._train` over the seeds (one
-:class:`dpnlab.group.Group`); this module lays the job out on disk — ``group.json``, one
-``seed<s>/`` per seed with what a single run's dir holds, the job's ``summary.json`` for the
-sweep table — and turns ``resume=<group dir>`` into each unfinished seed's checkpoint.
+The training itself is :func:`dpnlab.commands.phases.train_members` over the seeds (one
+:class:`dpnlab.group.Group`), the path a single run takes too; this module lays the job out
+on disk — ``group.json``, one ``seed<s>/`` per seed with what a single run's dir holds, the
+job's ``summary.json`` for the sweep table — and turns ``resume=<group dir>`` into each unfinished seed's checkpoint.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
+import shutil
+import uuid
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from dpnlab.commands.common import SUMMARY, output_dir
+from dpnlab.commands.common import JOB, SUMMARY, output_dir
 from dpnlab.commands.guard import LOCK, run_dir_lock
-from dpnlab.commands.train import _train, resolve_resume
-from dpnlab.config import Config
+from dpnlab.commands.phases import train_members, write_summary
+from dpnlab.commands.resume import resolve_resume
+from dpnlab.config import Config, ConfigError
+from dpnlab.loop import CHECKPOINT
+from dpnlab.tracking import Tracker, open_store, store_call
 
 GROUP = "group.json"   # in a group job's dir: {"group", "seeds", "dirs"}; each seed's run lives in seed<s>/
 
@@ -42,8 +48,6 @@ def train_group(cfg: Config, out_dir: Path | None = None,
     (seed → checkpoint) only those seeds run, continuing where their checkpoints left them.
     Returns the summaries of every seed of the group (those not run read from their dirs).
     """
-    import contextlib
-    import uuid
     out_dir = Path(out_dir or output_dir())
     out_dir.mkdir(parents=True, exist_ok=True)
     meta_path = out_dir / GROUP
@@ -62,7 +66,8 @@ def train_group(cfg: Config, out_dir: Path | None = None,
                 locks.enter_context(run_dir_lock(d))
             try:
                 if specs:
-                    _train(cfg, specs, single=False, group_tags=tags)
+                    for m in train_members(cfg, specs, group_tags=tags):
+                        write_summary(m)
             except KeyboardInterrupt as err:
                 err.out_dir = out_dir          # the resume hint names the group
                 raise
@@ -77,7 +82,6 @@ def _discard_unstarted(out_dir: Path, meta: dict, new_group: bool) -> None:
     start-up): their ``seed<s>/`` dirs hold nothing but the lock file; remove them, and a
     ``group.json`` this job wrote when no seed of it was started, as a single run leaves
     nothing (its Hydra dir then goes too: :func:`dpnlab.commands.guard.discard_own_dir`)."""
-    import shutil
     for d in meta["dirs"]:
         seed_dir = out_dir / d
         if seed_dir.is_dir() and {p.name for p in seed_dir.iterdir()} <= {LOCK}:
@@ -118,8 +122,6 @@ def resolve_group_resume(cfg: Config, explicit: list[str]) -> tuple[Config, dict
     its first checkpoint (it starts afresh). A seed that ended diverged stays ended (it would
     diverge again): said on stdout. ``seeds=``/``seed=`` on the command line are errors: the
     seeds are the group's. None when ``resume`` names no group (one run)."""
-    from dpnlab.config import ConfigError
-    from dpnlab.loop import CHECKPOINT
     path = Path(str(cfg.resume))
     if not (path.is_dir() and (path / GROUP).is_file()):
         return None
@@ -160,7 +162,6 @@ def resolve_group_resume(cfg: Config, explicit: list[str]) -> tuple[Config, dict
 
 def _run_end(cfg: Config, run_id: str) -> tuple[str | None, dict[str, str]]:
     """The run's status and tags in its store ((None, {}) when they cannot be read)."""
-    from dpnlab.tracking import open_store, store_call
     try:
         with store_call():
             run = open_store(cfg.tracking.uri).get_run(run_id)
@@ -193,8 +194,6 @@ def _keep_diverged(seed_dir: Path, seed: int, state: dict, tags: dict[str, str])
 def _end_orphan(seed_dir: Path) -> None:
     """A seed whose MLflow run was created but which has no checkpoint (``kill -9`` between the
     two) starts afresh in a new run: the old one is ended KILLED, not left RUNNING."""
-    from dpnlab.commands.common import JOB
-    from dpnlab.tracking import Tracker
     try:
         job = json.loads((seed_dir / JOB).read_text())
     except (OSError, ValueError):

@@ -27,6 +27,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from types import FrameType
 
+from dpnlab import stops
+from dpnlab.errors import Diverged, RunBusy  # noqa: F401  (RunBusy: re-exported)
+
 log = logging.getLogger("dpnlab")
 
 LOCK = "run.lock"      # in a run's output dir: held (flock) by the process running it
@@ -61,8 +64,7 @@ _STORE_CODE = ("sqlalchemy.", "alembic.", "mlflow.store.", "mlflow.tracking.", "
 def _in_store(frame: FrameType | None) -> bool:
     """Whether the interrupted code is inside a store call: a :func:`dpnlab.tracking.store_call`,
     or any frame of MLflow's store/sqlalchemy (a client call made outside the Tracker)."""
-    from dpnlab.tracking import in_store_call
-    if in_store_call():
+    if stops.in_store_call():
         return True
     while frame is not None:
         if frame.f_globals.get("__name__", "").startswith(_STORE_CODE):
@@ -72,15 +74,14 @@ def _in_store(frame: FrameType | None) -> bool:
 
 
 def _handler(signum: int, frame: FrameType | None) -> None:
-    from dpnlab import tracking
     if _STATE["stopping"]:             # a second signal: the stop under way may be waiting on a busy store
         _exit_now(signum)
     _STATE["stopping"] = signum
-    tracking.STORE["stop_by"] = time.monotonic() + STOP_SECONDS
+    stops.STORE["stop_by"] = time.monotonic() + STOP_SECONDS
     if _STATE["deferring"] or _in_store(frame):
         _STATE["pending"] = signum     # delivered when the store call / the run's ending is over
-        tracking.STORE["held"] = True
-        if not _STATE["deferring"] and not tracking.in_store_call():
+        stops.STORE["held"] = True
+        if not _STATE["deferring"] and not stops.in_store_call():
             signal.setitimer(signal.ITIMER_REAL, 0.02)   # MLflow code outside a store_call: poll for its end
         return
     raise Interrupted(signum)
@@ -98,11 +99,10 @@ def _poll(signum: int, frame: FrameType | None) -> None:
 
 def _deliver() -> None:
     """Raise the held stop (called at a safe point: no store call open, no run being ended)."""
-    from dpnlab import tracking
-    if _STATE["deferring"] or tracking.in_store_call():
+    if _STATE["deferring"] or stops.in_store_call():
         return
     signum, _STATE["pending"] = _STATE["pending"], 0
-    tracking.STORE["held"] = False
+    stops.STORE["held"] = False
     if signum:
         raise Interrupted(signum)
 
@@ -154,9 +154,8 @@ class _Watch:
 
 
 def _reset() -> None:
-    from dpnlab import tracking
     _STATE.update(pending=0, stopping=0)
-    tracking.STORE.update(held=False, stop_by=None)
+    stops.STORE.update(held=False, stop_by=None)
 
 
 def handlers_installed() -> bool:
@@ -170,7 +169,6 @@ def signal_handlers() -> Iterator[None]:
     a second signal while the first is handled ends the process at once (exit 128 + signal).
     The previous handlers come back at the end (``main`` is also called in-process); nested
     (the job function inside ``main``), the outer one keeps them."""
-    from dpnlab import tracking
     if handlers_installed():
         yield
         return
@@ -181,7 +179,7 @@ def signal_handlers() -> Iterator[None]:
     except ValueError:   # not the main thread (a launcher's worker thread): keep the defaults
         pass
     _reset()
-    tracking.STORE["deliver"] = _deliver if old else None
+    stops.STORE["deliver"] = _deliver if old else None
     watch = _Watch() if old else None
     try:
         yield
@@ -191,7 +189,7 @@ def signal_handlers() -> Iterator[None]:
             signal.setitimer(signal.ITIMER_REAL, 0)
         for sig, handler in old.items():
             signal.signal(sig, handler)
-        tracking.STORE["deliver"] = None
+        stops.STORE["deliver"] = None
         _reset()
 
 
@@ -254,7 +252,6 @@ class PhaseProgress:
 def ended_run(tracker, out_dir: Path, phase: Phase) -> Iterator[None]:
     """The guard: whatever leaves the block ends the tracker's MLflow run (once it has one, see
     ``Tracker.start``/``attach``, both called inside) with its true status."""
-    from dpnlab.metrics import Diverged
     status, tags = "FAILED", {"status": "failed"}
     try:
         yield
@@ -293,10 +290,6 @@ def _end(tracker, status: str, tags: dict[str, str]) -> None:
 
 
 # ---------------------------------------------------------------------------------- run dir lock
-class RunBusy(Exception):
-    """The run dir is held by a live process."""
-
-
 @contextlib.contextmanager
 def run_dir_lock(out_dir: Path) -> Iterator[None]:
     """An exclusive ``flock`` on ``<run dir>/run.lock`` for as long as the run is alive: a second

@@ -1,12 +1,14 @@
-"""The phases of tracked runs — start, initialisation, iterations, artifacts — for one run or a
-group of seeds trained together (``seeds=[...]``).
+"""The phases of tracked runs — start, initialisation, iterations, artifacts — for S >= 1
+seeds trained together: a single run is a group of one (``dpnlab train``), ``seeds=[...]`` a
+group of S (:mod:`dpnlab.commands.group_job`). :func:`train_members` is the one train path.
 
 Each seed is a :class:`Member`: its :class:`dpnlab.loop.Run`, its MLflow run (a
 :class:`dpnlab.tracking.Tracker`), its output dir with its checkpoint, and its own guard
 (:func:`dpnlab.commands.guard.ended_run`), so every seed's MLflow run ends with its own true
 status. A seed that diverges ends alone (FAILED, tagged ``diverged`` as a single run is) while
-the others go on; Ctrl-C/SIGTERM or an error ends every open one (KILLED/FAILED). For a single
-run (``single=True``) a divergence is raised at once, as before groups existed.
+the others go on; Ctrl-C/SIGTERM or an error ends every open one (KILLED/FAILED). The caller
+decides what a divergence means for the job: a single run's command raises it
+(:func:`dpnlab.commands.train.train`), a group's writes it into the seed's summary.
 """
 
 from __future__ import annotations
@@ -15,14 +17,21 @@ import json
 import logging
 import math
 import sys
-from collections.abc import Callable, Iterator, Sequence
+import time
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dpnlab.commands.common import JOB, hydra_tags
+from dpnlab import console
+from dpnlab.commands.common import JOB, SUMMARY, hydra_tags
 from dpnlab.commands.guard import Phase, ended_run
-from dpnlab.config import Config, to_flat_params
+from dpnlab.config import Config, ConfigError, to_flat_params
+from dpnlab.figures import save_strip
+from dpnlab.group import Group
+from dpnlab.loop import CHECKPOINT, Run
+from dpnlab.metrics import Diverged
+from dpnlab.tracking import Tracker, git_commit, runs_root
 
 log = logging.getLogger("dpnlab")
 
@@ -31,13 +40,14 @@ log = logging.getLogger("dpnlab")
 class Member:
     """One seed of a job: its run, its store entry, its dir, its guard."""
 
-    run: object                          # dpnlab.loop.Run
-    tracker: object                      # dpnlab.tracking.Tracker
+    run: Run
+    tracker: Tracker
     out_dir: Path
     resume_state: dict | None = None
     phase: Phase = field(default_factory=Phase)
     guard: object | None = None          # the entered ended_run context
     diverged: Exception | None = None    # set when the seed ended FAILED by divergence
+    started: float = field(default_factory=time.time)
 
     @property
     def seed(self) -> int:
@@ -48,6 +58,55 @@ class Member:
         guard, self.guard = self.guard, None
         if guard is not None:
             guard.__exit__(type(exc) if exc else None, exc, exc.__traceback__ if exc else None)
+
+
+def train_members(cfg: Config, specs: Sequence[tuple[Config, Path, dict | None]],
+                  group_tags: dict[str, str] | None = None) -> list[Member]:
+    """The one train path: the seeds of ``specs`` (config, output dir, checkpoint or None; one
+    spec is a single run) built, then driven together through start / initialise / iterate /
+    upload (:func:`run_phases`), each ending with its own status. ``cfg`` is the job's config
+    (a group's has ``seeds``). Returns the members; a seed's divergence is its ``diverged``."""
+    runs = [Run(c, _runs_root(d, st, runs_root())) for c, d, st in specs]   # env, demos, agent: ConfigError/DemoError
+    members = [Member(run, _tracker(c), d, st) for run, (c, d, st) in zip(runs, specs)]
+    with guarded(members):          # from here on each run ends FINISHED, FAILED or KILLED
+        run_phases(cfg, members, group_tags)
+    return members
+
+
+def _tracker(cfg: Config) -> Tracker:
+    """The run's store entry; a store that cannot be opened is one line, before any run exists."""
+    try:
+        return Tracker(cfg.tracking.uri, cfg.tracking.experiment or cfg.task.experiment, cfg.tracking.artifacts)
+    except Exception as err:
+        raise ConfigError(f"tracking.uri: cannot open the store {cfg.tracking.uri} "
+                          f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
+
+
+def _runs_root(out_dir: Path, resume_state: dict | None, default: Path) -> Path:
+    """Where the run keeps its demo cache: on resume the original run's (from its job.json),
+    so that a resume from another directory leaves nothing there."""
+    if resume_state is None:
+        return default
+    try:
+        return Path(json.loads((out_dir / JOB).read_text())["runs_root"])
+    except (OSError, ValueError, KeyError):
+        return default
+
+
+def write_summary(m: Member) -> dict:
+    """The member's ``summary.json`` (finished or diverged), written into its dir and returned."""
+    run, tracker, cfg = m.run, m.tracker, m.run.cfg
+    last = run.state.history[-1] if run.state.history else {}
+    summary = {"status": "diverged" if m.diverged else "finished", "algo": cfg.algo.name, "task": cfg.task.name,
+               "eta": cfg.eta, "seed": cfg.seed, "samples": run.state.samples,
+               "train/avg_reward": last.get("train/avg_reward", math.nan),
+               "eval/avg_reward": last.get("eval/avg_reward", math.nan), "best eval": run.state.best_eval,
+               "minutes": (time.time() - m.started) / 60, "run_id": tracker.run_id, "tracking_uri": tracker.uri,
+               "experiment": tracker.experiment_name, "out_dir": str(m.out_dir)}
+    if m.diverged:
+        summary["error"] = str(m.diverged)
+    (m.out_dir / SUMMARY).write_text(json.dumps(summary, indent=1))
+    return summary
 
 
 @contextmanager
@@ -66,23 +125,20 @@ def guarded(members: Sequence[Member]) -> Iterator[None]:
         m.end()
 
 
-def run_phases(cfg: Config, members: Sequence[Member], make_group: Callable[[], object], single: bool,
-               group_tags: dict[str, str] | None = None) -> None:
+def run_phases(cfg: Config, members: Sequence[Member], group_tags: dict[str, str] | None = None) -> None:
     """Start (or continue) each member's MLflow run, initialise, iterate, upload."""
-    from dpnlab import console
-    from dpnlab.metrics import Diverged
-
     for m in members:
-        _start(cfg if single else m.run.cfg, m, group_tags or {})
-    group = make_group()                       # after the checkpoints are loaded: it imports their state
+        _start(m, group_tags or {})
+    # after the checkpoints are loaded: it imports their state
+    group = Group([m.run for m in members], precision=members[0].run.precision)
     try:
         for i, m in enumerate(members):
             if m.run.state.iteration >= m.run.cfg.iterations:
                 group.alive[i] = False          # a resumed group whose seed had finished its iterations
-        _initialise(members, group, single)
+        _initialise(members, group, cfg)
         first = min((m.run.state.iteration for m, on in zip(members, group.alive) if on), default=cfg.iterations)
         title = f"{cfg.task.name} {cfg.algo.name} η={cfg.eta:g} " + (
-            f"seed={members[0].seed}" if single else f"seeds={[m.seed for m in members]}")
+            f"seeds={[m.seed for m in members]}" if cfg.seeds else f"seed={members[0].seed}")
         with console.RunProgress(cfg.iterations, cfg.learn.episodes, title) as bars:
             progress = _Phases(bars, members, cfg.learn.episodes)
             bars.start(first)
@@ -94,21 +150,21 @@ def run_phases(cfg: Config, members: Sequence[Member], make_group: Callable[[], 
                     m = members[i]
                     if isinstance(out, Diverged):
                         m.phase(diverged_in(out))
-                        _diverged(m, out, single)
+                        _diverged(m, out, cfg)
                         continue
                     try:
                         # checkpoint first, then metrics: a kill in between is repaired on resume
                         m.phase("checkpoint")
-                        m.run.save_checkpoint(m.out_dir / _ckpt(), m.tracker.run_id)
+                        m.run.save_checkpoint(m.out_dir / CHECKPOINT, m.tracker.run_id)
                         m.phase("metrics")
                         m.tracker.log_metrics(out, step=m.run.state.samples)
                     except Diverged as err:     # this seed alone: the others go on
                         err.iteration = err.iteration or m.run.state.iteration
                         group.drop(i)
-                        _diverged(m, err, single)
+                        _diverged(m, err, cfg)
                         continue
                     bars.iteration(m.run.state.iteration - 1, m.run.state.samples, out,
-                                   label=None if single else f"seed={m.seed}")
+                                   label=f"seed={m.seed}" if cfg.seeds else None)
                     if m.run.state.iteration >= m.run.cfg.iterations:
                         group.alive[i] = False
     finally:
@@ -117,13 +173,7 @@ def run_phases(cfg: Config, members: Sequence[Member], make_group: Callable[[], 
         if m.diverged is None:
             m.phase("artifacts")
             log_artifacts(m.tracker, m.run, m.out_dir)
-            if not single:
-                m.end()
-
-
-def _ckpt() -> str:
-    from dpnlab.loop import CHECKPOINT
-    return CHECKPOINT
+            m.end()
 
 
 def _set_phase(members: Sequence[Member], group, name: str) -> None:
@@ -162,19 +212,18 @@ def diverged_in(err: Exception) -> str:
     return "metrics"    # dpnlab.metrics.check_divergence: the iteration's loss, Bellman error, outputs
 
 
-def _diverged(m: Member, err: Exception, single: bool) -> None:
-    if single:
-        raise err
+def _diverged(m: Member, err: Exception, cfg: Config) -> None:
+    """The seed ends FAILED (tagged diverged) at once; a group's others go on, and say so."""
     m.diverged = err
-    where = "during demo initialisation" if err.iteration == 0 else f"at iteration {err.iteration}"
-    print(f"dpnlab: seed {m.seed} diverged {where}: {err.reason} (its MLflow run {m.tracker.run_id} "
-          "marked FAILED; the other seeds go on)", file=sys.stderr)
+    if cfg.seeds:   # a single run's command reports its divergence itself (dpnlab.commands.train)
+        where = "during demo initialisation" if err.iteration == 0 else f"at iteration {err.iteration}"
+        print(f"dpnlab: seed {m.seed} diverged {where}: {err.reason} (its MLflow run {m.tracker.run_id} "
+              "marked FAILED; the other seeds go on)", file=sys.stderr)
     m.end(err)
 
 
-def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
+def _start(m: Member, group_tags: dict[str, str]) -> None:
     """A new MLflow run (params, tags, job.json, the iteration-0 checkpoint), or the resumed one."""
-    from dpnlab.tracking import git_commit
     run, tracker = m.run, m.tracker
     if m.resume_state is not None:
         m.phase("resume")
@@ -190,17 +239,16 @@ def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
     tracker.start(name, to_flat_params(c), tags)
     (m.out_dir / JOB).write_text(json.dumps({"run_id": tracker.run_id, "tracking_uri": tracker.uri,
                                              "runs_root": str(run.root)}))
-    run.save_checkpoint(m.out_dir / _ckpt(), tracker.run_id)   # iteration 0: resumable from here on
+    run.save_checkpoint(m.out_dir / CHECKPOINT, tracker.run_id)   # iteration 0: resumable from here on
 
 
-def _initialise(members: Sequence[Member], group, single: bool) -> None:
+def _initialise(members: Sequence[Member], group: Group, cfg: Config) -> None:
     """Algorithm 2 for the members that have demonstrations and have not been initialised yet
     (again after a stop during it)."""
     todo = [i for i, m in enumerate(members) if group.alive[i] and m.run.demo_batch is not None
             and m.run.state.iteration == 0 and len(m.run.memory) == 0]
     if not todo:
         return
-    from dpnlab.metrics import Diverged
     for i in todo:
         members[i].phase("initialisation")
     diverged = group.initialise(todo)
@@ -210,23 +258,21 @@ def _initialise(members: Sequence[Member], group, single: bool) -> None:
         try:
             if i in diverged:
                 raise diverged[i]
-            m.run.save_checkpoint(m.out_dir / _ckpt(), m.tracker.run_id)
+            m.run.save_checkpoint(m.out_dir / CHECKPOINT, m.tracker.run_id)
             init_metrics = {"init/loss": m.run.init_loss,   # the demonstrator's level: a reference line of the report
                             "demo/avg_reward": float(m.run.demo_batch.rewards.float().mean())}
             m.tracker.set_tags({"demo_source": str(m.run.demo_source)})
             init_metrics = {k: v for k, v in init_metrics.items() if not math.isnan(v)}
             if init_metrics:
                 m.tracker.log_metrics(init_metrics, step=0)
-        except Diverged as err:      # this seed alone (a single run: raised at once)
+        except Diverged as err:      # this seed alone
             err.iteration = 0
             group.drop(i)
-            _diverged(m, err, single)
+            _diverged(m, err, cfg)
 
 
 def log_artifacts(tracker, run, out_dir: Path) -> None:
     """The job's ``.hydra/``, the final checkpoint and the rollout strip, as the run's artifacts."""
-    from dpnlab.loop import CHECKPOINT
-    from dpnlab.rollout import save_strip
     hydra_dir = out_dir / ".hydra"
     if not hydra_dir.is_dir() and (out_dir.parent / ".hydra").is_dir():
         hydra_dir = out_dir.parent / ".hydra"      # a seed of a group: the group job's config

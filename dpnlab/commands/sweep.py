@@ -21,7 +21,9 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
+from dpnlab import console
 from dpnlab.commands.common import JOB, PARENT, SUMMARY, read_parent
+from dpnlab.tracking import Tracker, git_commit
 
 log = logging.getLogger("dpnlab")
 
@@ -49,7 +51,6 @@ class SweepSummary(Callback):
 def report_sweep(sweep_dir: Path, interrupted: bool = False) -> list[dict]:
     """Print the sweep table from the job dirs; mark killed jobs' runs; count the failures.
     ``interrupted``: the sweep itself was stopped (its parent run ends KILLED)."""
-    from dpnlab import console
     rows = []
     for job_dir in sorted((d for d in sweep_dir.glob("*") if (d / ".hydra").is_dir()),
                           key=lambda d: (len(d.name), d.name)):
@@ -100,7 +101,6 @@ def start_parent(config: DictConfig, sweep_dir: Path) -> str | None:
     or the task's), from the base config, so the parent sits beside its children. A store
     that cannot be reached here costs the nesting, not the sweep: a warning, and no parent.
     """
-    from dpnlab.tracking import Tracker, git_commit
     overrides = [str(o) for o in (_select(config, "hydra.overrides.task") or [])]
     sweep_id = sweep_dir.name
     experiment = _select(config, "tracking.experiment") or _select(config, "task.experiment") or "Default"
@@ -127,7 +127,6 @@ def finish_parent(sweep_dir: Path, rows: list[dict], interrupted: bool = False) 
     """End the sweep's parent run with its job table (artifacts ``sweep_table.json``/``.md``,
     counts as metrics): FINISHED when every job finished, KILLED when the sweep was stopped,
     else FAILED."""
-    from dpnlab.tracking import Tracker
     parent = read_parent(sweep_dir)
     if parent is None:
         return
@@ -191,7 +190,6 @@ def _markdown(rows: list[dict]) -> str:
 
 
 def _mark_killed(job: dict) -> None:
-    from dpnlab.tracking import Tracker
     try:
         t = Tracker(job["tracking_uri"], "unused")
         t.run_id = job["run_id"]

@@ -1,23 +1,25 @@
-"""``dpnlab train`` (and each job of ``dpnlab sweep``): one run tracked in MLflow, resumable.
+"""``dpnlab train`` (and each job of ``dpnlab sweep``): one run, or a group of seeds, tracked in
+MLflow, resumable.
 
-:func:`train` is the orchestration (env + agent from :class:`dpnlab.loop.Run`, the MLflow run,
-checkpoints at iteration boundaries, the final artifacts); :func:`resolve_resume` turns
-``resume=`` into the checkpoint's own config; :func:`train_entry` is the Hydra job function.
+:func:`train_entry` is the Hydra job function; :func:`_job` resolves ``resume=``
+(:mod:`dpnlab.commands.resume`), checks this machine (:mod:`dpnlab.preflight`) and trains: one
+run (:func:`train`) or a group (:func:`dpnlab.commands.group_job.train_group`), both through the
+one train path :func:`dpnlab.commands.phases.train_members`.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import math
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from dpnlab.commands.common import JOB, SUMMARY, JobState, explicit_overrides, fail, hydra_tags, output_dir
+from dpnlab import console
+from dpnlab.commands.common import SUMMARY, JobState, explicit_overrides, fail, hydra_tags, output_dir
+from dpnlab.commands.group_job import group_result, group_summary, resolve_group_resume, train_group
 from dpnlab.commands.guard import (
     RunBusy,
     discard_own_dir,
@@ -26,8 +28,13 @@ from dpnlab.commands.guard import (
     run_dir_lock,
     signal_handlers,
 )
-from dpnlab.config import Config, ConfigError, to_flat_params, validate
-from dpnlab.demos import DemoError
+from dpnlab.commands.phases import train_members, write_summary
+from dpnlab.commands.resume import resolve_resume
+from dpnlab.config import Config, ConfigError, validate
+from dpnlab.errors import DemoError, Diverged
+from dpnlab.preflight import check_environment
+from dpnlab.tracking import open_store, resolve_uri
+from dpnlab.tune import JobResult  # a dict whose float() is the objective (hydra-optuna-sweeper)
 
 log = logging.getLogger("dpnlab")
 
@@ -47,143 +54,14 @@ def train(cfg: Config, out_dir: Path | None = None, resume_state: dict | None = 
     out_dir = out_dir or output_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
     with run_dir_lock(out_dir):
-        return _train(cfg, [(cfg, out_dir, resume_state)], single=True)[0]
-
-
-def _train(cfg: Config, specs: list[tuple[Config, Path, dict | None]], single: bool,
-           group_tags: dict[str, str] | None = None) -> list[dict[str, Any]]:
-    """The runs of ``specs`` (config, output dir, checkpoint or None) as one group; their summaries."""
-    from dpnlab.commands.phases import Member, guarded, run_phases
-    from dpnlab.group import Group
-    from dpnlab.loop import Run
-    from dpnlab.tracking import runs_root
-
-    t_start = time.time()
-    runs = [Run(c, _runs_root(d, st, runs_root())) for c, d, st in specs]   # env, demos, agent: ConfigError/DemoError
-    members = [Member(run, _tracker(c), d, st) for run, (c, d, st) in zip(runs, specs)]
-
-    def make_group():
-        return runs[0].group if single else Group(runs, precision=runs[0].precision)
-
-    with guarded(members):          # from here on each run ends FINISHED, FAILED or KILLED
-        run_phases(cfg, members, make_group, single, group_tags)
-    return [_write_summary(m.run.cfg, m.run, m.tracker, m.tracker.run_id, m.out_dir,
-                           "diverged" if m.diverged else "finished", time.time() - t_start,
-                           str(m.diverged) if m.diverged else None) for m in members]
-
-
-def _tracker(cfg: Config):
-    """The run's store entry; a store that cannot be opened is one line, before any run exists."""
-    from dpnlab.tracking import Tracker
-    try:
-        return Tracker(cfg.tracking.uri, cfg.tracking.experiment or cfg.task.experiment, cfg.tracking.artifacts)
-    except Exception as err:
-        raise ConfigError(f"tracking.uri: cannot open the store {cfg.tracking.uri} "
-                          f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
-
-
-def _runs_root(out_dir: Path, resume_state: dict | None, default: Path) -> Path:
-    """Where the run keeps its demo cache: on resume the original run's (from its job.json),
-    so that a resume from another directory leaves nothing there."""
-    if resume_state is None:
-        return default
-    try:
-        return Path(json.loads((out_dir / JOB).read_text())["runs_root"])
-    except (OSError, ValueError, KeyError):
-        return default
-
-
-def _write_summary(cfg: Config, run, tracker, run_id: str, out_dir: Path, status: str, seconds: float,
-                   error: str | None = None) -> dict:
-    last = run.state.history[-1] if run.state.history else {}
-    summary = {"status": status, "algo": cfg.algo.name, "task": cfg.task.name, "eta": cfg.eta,
-               "seed": cfg.seed, "samples": run.state.samples,
-               "train/avg_reward": last.get("train/avg_reward", math.nan),
-               "eval/avg_reward": last.get("eval/avg_reward", math.nan), "best eval": run.state.best_eval,
-               "minutes": seconds / 60, "run_id": run_id, "tracking_uri": tracker.uri,
-               "experiment": tracker.experiment_name, "out_dir": str(out_dir)}
-    if error:
-        summary["error"] = error
-    (out_dir / SUMMARY).write_text(json.dumps(summary, indent=1))
-    return summary
-
-
-# may change on resume; the rest is the checkpoint's
-RESUMABLE = {"resume", "iterations", "device", "threads", "learn.stack"}
-
-
-def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tuple[Config, dict]:
-    """The checkpoint named by ``resume`` (a run dir, a checkpoint file or an MLflow run id) and
-    the config to continue with: the checkpoint's own, except for :data:`RESUMABLE` keys.
-    A key given on the command line that contradicts the checkpoint is an error (``seeds``, and
-    with ``group`` ``seed``, are the group's: :func:`resolve_group_resume`)."""
-    import re
-
-    from dpnlab.loop import read_checkpoint
-    target = str(cfg.resume)
-    path = Path(target)
-    if not path.exists() and re.fullmatch(r"[0-9a-f]{32}", target):
-        from mlflow.tracking import MlflowClient
-
-        from dpnlab.tracking import default_uri
-        uri = cfg.tracking.uri or default_uri()
-        if uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file():
-            raise ConfigError(f"resume: no MLflow run {target}: there is no store at {uri}")
-        try:
-            tags = MlflowClient(uri).get_run(target).data.tags
-        except Exception:
-            raise ConfigError(f"resume: no MLflow run {target} in {uri}") from None
-        if "out_dir" not in tags:
-            raise ConfigError(f"resume: MLflow run {target} has no out_dir tag (not a dpnlab run)")
-        path = Path(tags["out_dir"])
-    state = read_checkpoint(path)
-    saved = state["config"]
-    task = saved["task"]
-    saved["task"] = {k: task[k] for k in ("name", "env_id", "experiment")} | task.get("kwargs", {})
-    try:
-        old = validate(saved)
-    except ConfigError as err:
-        raise ConfigError(f"checkpoint {state['path']}: its config is invalid here ({err})") from None
-    now_flat, old_flat = to_flat_params(cfg), to_flat_params(old)
-    if not group and cfg.seeds and any(item.lstrip("+~").split("=", 1)[0] == "seeds" for item in explicit):
-        raise ConfigError(f"resume: seeds={list(cfg.seeds)} contradicts the checkpoint, one run of seed={old.seed} "
-                          f"({state['path']}): a resumed run keeps its own seed; drop seeds")
-    for item in explicit:
-        key = item.lstrip("+~").split("=", 1)[0]
-        if key in RESUMABLE or key.startswith("hydra") or key in ("experiment", "seeds") or (group and key == "seed"):
-            continue   # seeds (and a group's seed) are the group's, not one seed's
-        flat_key = f"{key}.name" if key in ("algo", "task", "init") else key
-        if now_flat.get(flat_key) != old_flat.get(flat_key):
-            raise ConfigError(f"resume: {key}={now_flat.get(flat_key)} contradicts the checkpoint's "
-                              f"{key}={old_flat.get(flat_key)} ({state['path']})")
-    if any(item.split("=", 1)[0] == "experiment" for item in explicit):
-        preset = [item for item in explicit if item.split("=", 1)[0] == "experiment"][-1]   # the last one wins
-        free = RESUMABLE | {"demo", "report", "note", "seeds"} | ({"seed"} if group else set())   # not computed
-        for key, value in now_flat.items():
-            if key.split(".")[0] in free or key in free or key in ("tracking.uri", "tracking.artifacts"):
-                continue
-            if value != old_flat.get(key, value):
-                raise ConfigError(f"resume: {preset} contradicts the checkpoint ({key}={value}, the checkpoint's "
-                                  f"{old_flat.get(key)}): a resumed run keeps its own config; drop {preset}")
-    if not old.tracking.uri:   # a checkpoint from before the URI was recorded: the job's own file has it
-        job = Path(state["path"]).parent / JOB
-        try:
-            old.tracking.uri = json.loads(job.read_text())["tracking_uri"]
-        except (OSError, ValueError, KeyError):
-            pass
-    given = {item.split("=", 1)[0] for item in explicit}
-    for key in ("iterations", "device", "threads"):
-        if key in given:
-            setattr(old, key, getattr(cfg, key))
-    if "learn.stack" in given:   # how the updates run, not what they compute (equal to float tolerance)
-        old.learn.stack = cfg.learn.stack
-    old.resume = cfg.resume
-    return old, state
+        (member,) = train_members(cfg, [(cfg, out_dir, resume_state)])
+    if member.diverged is not None:   # a single run's divergence is the job's (exit code 3)
+        raise member.diverged
+    return write_summary(member)
 
 
 def _mlflow_status(cfg: Config, run_id: str) -> str | None:
     """The run's status in its store (None when it cannot be read)."""
-    from dpnlab.tracking import open_store
     try:
         return open_store(cfg.tracking.uri).get_run(run_id).info.status
     except Exception:
@@ -192,9 +70,6 @@ def _mlflow_status(cfg: Config, run_id: str) -> str | None:
 
 def _job(cfg: Config, multirun: bool) -> dict[str, Any]:
     """Resolve ``resume=``, check the environment, train: one run, or a group of seeds."""
-    from dpnlab.commands.group_job import group_result, group_summary, resolve_group_resume, train_group
-    from dpnlab.preflight_checks import check_environment
-    from dpnlab.tracking import resolve_uri
     explicit = explicit_overrides()
     keys = {item.lstrip("+~").split("=", 1)[0] for item in explicit}
     if cfg.seeds and not cfg.resume and "seed" in keys:
@@ -250,7 +125,6 @@ def train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
 
 
 def _entry(dcfg: DictConfig, worker: bool) -> dict[str, Any] | None:
-    from dpnlab.metrics import Diverged
     multirun = hydra_tags().get("sweep_id") is not None
     try:
         summary = _job(validate(dcfg), multirun)
@@ -284,7 +158,6 @@ def _entry(dcfg: DictConfig, worker: bool) -> dict[str, Any] | None:
         summary = {"status": "failed", "error": f"{type(err).__name__}: {err}".splitlines()[0]}
     rows = summary.pop("group_rows", None)
     if not multirun:
-        from dpnlab import console
         if rows is None:
             console.print_run_summary(summary)
         else:
@@ -309,5 +182,4 @@ def _entry(dcfg: DictConfig, worker: bool) -> dict[str, Any] | None:
             keys = ("algo", "eta", "seed")
             summary = {k: OmegaConf.select(dcfg, k if k != "algo" else "algo.name") for k in keys} | summary
             (out / SUMMARY).write_text(json.dumps(summary, indent=1, default=str))
-    from dpnlab.tune import JobResult  # a dict whose float() is the objective (hydra-optuna-sweeper)
     return JobResult(summary)

@@ -5,13 +5,14 @@ from __future__ import annotations
 import os
 import sys
 
+from dpnlab.tracking import default_uri, open_store, runs_root, sqlite_path
+
 
 def ui(argv: list[str]) -> int:
     """The MLflow UI on 127.0.0.1 against the dpnlab store: one worker, job execution off
     (the defaults start 4 workers and a job runner: ≈3 GB on a laptop)."""
     import argparse
 
-    from dpnlab.tracking import default_uri, open_store, runs_root, sqlite_path
     p = argparse.ArgumentParser(
         prog="dpnlab ui", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="The MLflow UI on 127.0.0.1 against <cwd>/runs/mlflow.db (one worker, job execution off).",

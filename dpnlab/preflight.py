@@ -1,15 +1,15 @@
-"""Checks of what would fail *later*, made before any MLflow run or output exists.
+"""Checks of what would fail *later* on this machine, made before any MLflow run or output exists.
 
-:func:`dpnlab.config.validate` checks each value against its type and range. Some values are
-well-typed and still cannot run: a name that contradicts what runs, a seed numpy refuses, a
-device torch cannot open, a store that is unreachable, a local memory larger than the
-machine's RAM, an artifact folder nobody can write. Each of those used to pass validation and
-crash minutes later, leaving a FAILED (or RUNNING) run behind. Here each becomes one
-:class:`ConfigError` line naming the key.
+:func:`dpnlab.config.validate` checks each value against its type and range, and the
+contradictions that need nothing but the config (:func:`dpnlab.config.check_values`). Some
+configs are valid and still cannot run here: a device torch cannot open, a store that is
+unreachable, a local memory larger than the machine's RAM, an artifact folder nobody can
+write. Each of those used to pass validation and crash minutes later, leaving a FAILED (or
+RUNNING) run behind. Here each becomes one :class:`ConfigError` line naming the key.
 
-:func:`check_values` needs nothing but the config (called by ``validate``);
-:func:`check_environment` looks at this machine (devices, memory, filesystem, network) and is
-called by ``dpnlab train`` once the config to run is known (after ``resume=`` is resolved).
+:func:`check_environment` looks at this machine (devices, memory, filesystem, network); only
+the commands call it (``dpnlab train``, once the config to run is known: after ``resume=`` is
+resolved).
 """
 
 from __future__ import annotations
@@ -20,78 +20,13 @@ import sys
 import urllib.error
 import urllib.request
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-from dpnlab.config import ConfigError
+from dpnlab.config import Config, ConfigError
+from dpnlab.envs import make_env
+from dpnlab.tracking import default_uri, runs_root, sqlite_path
 
-if TYPE_CHECKING:
-    from dpnlab.config import Config
-
-SEED_MAX = 2**32 - 1          # numpy's legacy seeding and gymnasium's reset seeds stop here
 PROBE_SECONDS = 3.0           # one try at a tracking server (MLflow itself retries for minutes)
 MEMORY_FRACTION = 0.9         # of the memory available now, for the local memory D
-# algo.family → (name without dueling, name with dueling); None: no dueling variant exists
-NAMES: dict[str, tuple[str, str | None]] = {"dpn": ("dpn", "ddpn"), "dqn": ("dqn", "dueling_dqn"),
-                                            "supervised": ("supervised", None), "random": ("random", None)}
-SCHEMES = {"sqlite", "http", "https", "file", "postgresql", "mysql", "mssql", "databricks"}
-
-
-# ---------------------------------------------------------------------------------- config only
-def check_values(c: Config) -> None:
-    """Contradictions and ranges that need only the config."""
-    if not 0 <= c.seed <= SEED_MAX:
-        raise ConfigError(f"seed: must be in [0, 2**32 - 1], got {c.seed}")
-    if c.seeds is not None:
-        check_seeds(list(c.seeds))
-    check_algo_name(c.algo.name, c.algo.family, c.algo.dueling, c.learn.update_every)
-    if c.init.demo_file and c.init.name != "demo":
-        raise ConfigError(f"init.demo_file: given ({c.init.demo_file}) but init={c.init.name}: "
-                          "add init=demo to learn from it")
-    uri = c.tracking.uri
-    if uri:
-        scheme = uri.split("://", 1)[0].split("+", 1)[0].lower() if "://" in uri else ""
-        if scheme not in SCHEMES:
-            raise ConfigError(f"tracking.uri: {uri!r} is not a store MLflow can open "
-                              "(sqlite:///<abs path>, http(s)://host:port, postgresql://...)")
-        if scheme == "sqlite" and uri.removeprefix("sqlite://").strip("/").split("?")[0] in ("", ":memory:"):
-            raise ConfigError(f"tracking.uri: {uri} keeps the run in memory and loses it at exit: "
-                              "use a file, sqlite:///<abs path>")
-
-
-def check_seeds(seeds: list[int]) -> None:
-    """``seeds=[...]``: a non-empty list of distinct seeds in numpy's range (each is a run of its own)."""
-    if not seeds:
-        raise ConfigError("seeds: an empty list: give at least one seed (or leave seeds unset and use seed=)")
-    bad = [s for s in seeds if not 0 <= s <= SEED_MAX]
-    if bad:
-        raise ConfigError(f"seeds: must be in [0, 2**32 - 1], got {bad[0]}")
-    dup = sorted({s for s in seeds if seeds.count(s) > 1})
-    if dup:
-        raise ConfigError(f"seeds: seed {dup[0]} appears twice (each seed is one run)")
-
-
-def check_algo_name(name: str, family: str, dueling: bool, update_every: str) -> None:
-    """A run is filed under ``algo.name``: for the built-in families it must be what runs.
-
-    The name is ``family`` + ``dueling`` (``dpn``/``ddpn``, ``dqn``/``dueling_dqn``, ...), or that
-    with the schedule it claims (``dqn_episode``: then ``learn.update_every`` must be episode).
-    We reject rather than derive: ``algo.name=x`` and ``algo=dqn algo.dueling=true`` are both
-    a user's stated intent that contradicts the rest, and a silently rewritten name is as
-    misleading as a wrong one. Families from outside dpnlab (a module on ``hydra.searchpath``)
-    name themselves."""
-    if family not in NAMES:
-        return
-    plain, duel = NAMES[family]
-    if dueling and duel is None:
-        raise ConfigError(f"algo.dueling: algo.family={family} has no dueling variant, got true")
-    expected = duel if dueling else plain
-    if name in (expected, f"{expected}_{update_every}"):
-        return
-    base, _, schedule = name.rpartition("_")
-    if base == expected and schedule in ("step", "episode", "iteration"):
-        raise ConfigError(f"algo.name: {name!r} names the {schedule} schedule but learn.update_every={update_every}")
-    raise ConfigError(f"algo.name: {name!r} is not what runs: algo.family={family} with "
-                      f"algo.dueling={str(dueling).lower()} is {expected} (use algo={expected})")
 
 
 # ---------------------------------------------------------------------------------- this machine
@@ -149,7 +84,6 @@ def _size(n: float) -> str:
 def check_memory(cfg: Config, obs_shape: tuple[int, ...] | None) -> None:
     """D (or DQN's replay) is allocated up front as two uint8 image tensors: capacity × 2 × obs."""
     if obs_shape is None:
-        from dpnlab.loop import make_env
         env = make_env(cfg)
         obs_shape = tuple(env.observation_space.shape)
         env.close()
@@ -183,9 +117,7 @@ def _writable_target(path: Path) -> str | None:
 
 def check_store(uri: str | None) -> None:
     """The store is reachable: a sqlite file that can be created, or a server that answers."""
-    from dpnlab.tracking import sqlite_path
     if not uri:
-        from dpnlab.tracking import default_uri
         uri = default_uri()
     db = sqlite_path(uri)
     if db is not None:
@@ -223,7 +155,6 @@ def check_artifacts(uri: str | None, artifacts: str | None) -> None:
     if artifacts:
         path = Path(artifacts.removeprefix("file://"))
     else:
-        from dpnlab.tracking import runs_root
         path = runs_root() / "artifacts"
     if path.exists() and not path.is_dir():
         raise ConfigError(f"tracking.artifacts: {path} is a file, not a folder")

@@ -1,0 +1,57 @@
+"""``resume=``: the checkpoint a run continues from and the config it continues with.
+
+The lookup (MLflow run id, run dir, checkpoint file) and the config rebuilt from the
+checkpoint are :mod:`dpnlab.runs`' (``dpnlab rollout`` uses the same); here is what a resume
+adds: which keys may change, and a command line that contradicts the checkpoint is an error.
+A group's resume (``resume=<group dir>``) is :func:`dpnlab.commands.group_job.resolve_group_resume`,
+one :func:`resolve_resume` per seed.
+"""
+
+from __future__ import annotations
+
+from dpnlab import runs
+from dpnlab.config import Config, ConfigError, to_flat_params
+from dpnlab.loop import read_checkpoint
+
+# may change on resume; the rest is the checkpoint's
+RESUMABLE = {"resume", "iterations", "device", "threads", "learn.stack"}
+
+
+def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tuple[Config, dict]:
+    """The checkpoint named by ``resume`` (a run dir, a checkpoint file or an MLflow run id) and
+    the config to continue with: the checkpoint's own, except for :data:`RESUMABLE` keys.
+    A key given on the command line that contradicts the checkpoint is an error (``seeds``, and
+    with ``group`` ``seed``, are the group's: :func:`resolve_group_resume`)."""
+    state = read_checkpoint(runs.locate(str(cfg.resume), cfg.tracking.uri))
+    old = runs.saved_config(state)
+    now_flat, old_flat = to_flat_params(cfg), to_flat_params(old)
+    if not group and cfg.seeds and any(item.lstrip("+~").split("=", 1)[0] == "seeds" for item in explicit):
+        raise ConfigError(f"resume: seeds={list(cfg.seeds)} contradicts the checkpoint, one run of seed={old.seed} "
+                          f"({state['path']}): a resumed run keeps its own seed; drop seeds")
+    for item in explicit:
+        key = item.lstrip("+~").split("=", 1)[0]
+        if key in RESUMABLE or key.startswith("hydra") or key in ("experiment", "seeds") or (group and key == "seed"):
+            continue   # seeds (and a group's seed) are the group's, not one seed's
+        flat_key = f"{key}.name" if key in ("algo", "task", "init") else key
+        if now_flat.get(flat_key) != old_flat.get(flat_key):
+            raise ConfigError(f"resume: {key}={now_flat.get(flat_key)} contradicts the checkpoint's "
+                              f"{key}={old_flat.get(flat_key)} ({state['path']})")
+    if any(item.split("=", 1)[0] == "experiment" for item in explicit):
+        preset = [item for item in explicit if item.split("=", 1)[0] == "experiment"][-1]   # the last one wins
+        free = RESUMABLE | {"demo", "report", "note", "seeds"} | ({"seed"} if group else set())   # not computed
+        for key, value in now_flat.items():
+            if key.split(".")[0] in free or key in free or key in ("tracking.uri", "tracking.artifacts"):
+                continue
+            if value != old_flat.get(key, value):
+                raise ConfigError(f"resume: {preset} contradicts the checkpoint ({key}={value}, the checkpoint's "
+                                  f"{old_flat.get(key)}): a resumed run keeps its own config; drop {preset}")
+    if not old.tracking.uri:   # a checkpoint from before the URI was recorded: the job's own file has it
+        old.tracking.uri = runs.job_uri(state) or old.tracking.uri
+    given = {item.split("=", 1)[0] for item in explicit}
+    for key in ("iterations", "device", "threads"):
+        if key in given:
+            setattr(old, key, getattr(cfg, key))
+    if "learn.stack" in given:   # how the updates run, not what they compute (equal to float tolerance)
+        old.learn.stack = cfg.learn.stack
+    old.resume = cfg.resume
+    return old, state

@@ -1,0 +1,98 @@
+"""Pictures of episodes, drawn from frames: the run's rollout strip (matplotlib), annotated
+frames, frame strips and GIFs (PIL). Pure drawing: no run, store or env is touched here, so
+the training phases (``rollout.png``) and ``dpnlab rollout``/``gradcam`` share it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from dpnlab.gradcam import to_rgb
+
+GIF_MS = 400          # per frame: slow enough to read the reward on each
+STRIP_GAP = 4         # px of white between the strip's frames
+
+
+# ---------------------------------------------------------------------------- the run's strip
+def save_strip(frames, path: Path, title: str) -> Path:
+    """Frames side by side with their step numbers (like the paper's Figs. 8 and 10)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    n = len(frames)
+    fig, axes = plt.subplots(1, n, figsize=(1.6 * n, 1.9), squeeze=False)
+    for k, (ax, f) in enumerate(zip(axes[0], frames)):
+        ax.imshow(f.squeeze(), cmap="gray" if f.ndim == 2 or f.shape[-1] == 1 else None)
+        ax.set_title(f"{k}", fontsize=8)
+        ax.axis("off")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------- drawing
+def frame_label(step: int, reward: float | None) -> str:
+    """The text on frame ``step``: the reward the step into it paid (none for the reset frame)."""
+    return f"t={step}  start" if reward is None else f"t={step}  r={reward:+.3f}"
+
+
+def _font(size: int):
+    from PIL import ImageFont
+    try:
+        return ImageFont.load_default(size=size)
+    except (TypeError, OSError):   # Pillow without FreeType: the fixed bitmap font
+        return ImageFont.load_default()
+
+
+def annotate(image: np.ndarray, text: str) -> np.ndarray:
+    """``image`` (HxW, HxWx1 or HxWx3 uint8) as RGB under a light banner holding ``text``;
+    the banner's height scales with the image so the label stays readable at any render size."""
+    from PIL import Image, ImageDraw
+    rgb = to_rgb(image)
+    h, w = rgb.shape[:2]
+    band = max(12, h // 10)
+    out = Image.new("RGB", (w, h + band), (235, 235, 235))
+    out.paste(Image.fromarray(rgb), (0, band))
+    ImageDraw.Draw(out).text((3, band // 2), text, fill=(0, 0, 0), font=_font(max(8, int(band * 0.7))), anchor="lm")
+    return np.asarray(out)
+
+
+def strip_steps(n_frames: int, max_frames: int) -> list[int]:
+    """Which frames the strip shows: all, or ``max_frames`` spread evenly (first and last kept)."""
+    if n_frames <= max_frames:
+        return list(range(n_frames))
+    return sorted(set(np.linspace(0, n_frames - 1, max_frames).round().astype(int).tolist()))
+
+
+def strip_image(tiles: Sequence[np.ndarray], title: str) -> np.ndarray:
+    """Equal-sized tiles side by side, :data:`STRIP_GAP` px apart, under a title banner."""
+    from PIL import Image, ImageDraw
+    h, w = tiles[0].shape[:2]
+    band = max(14, h // 12)
+    out = Image.new("RGB", (len(tiles) * w + (len(tiles) - 1) * STRIP_GAP, h + band), (255, 255, 255))
+    for k, tile in enumerate(tiles):
+        out.paste(Image.fromarray(tile), (k * (w + STRIP_GAP), band))
+    ImageDraw.Draw(out).text((3, band // 2), title, fill=(0, 0, 0), font=_font(max(8, int(band * 0.7))), anchor="lm")
+    return np.asarray(out)
+
+
+def save_gif(tiles: Sequence[np.ndarray], path: Path) -> Path:
+    """An endlessly looping GIF, one tile per :data:`GIF_MS`. Tiles must differ from their
+    neighbours (the step number does that): Pillow merges identical consecutive frames."""
+    from PIL import Image
+    images = [Image.fromarray(t) for t in tiles]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=GIF_MS, loop=0)
+    return path
+
+
+def save_png(image: np.ndarray, path: Path) -> Path:
+    from PIL import Image
+    Image.fromarray(image).save(path)
+    return path
+
+

@@ -1,0 +1,68 @@
+"""A run, found from what a user names it by: an MLflow run id, its run dir or its checkpoint
+file; its checkpoint, and the config it was trained with.
+
+``resume=`` (:mod:`dpnlab.commands.resume`) and ``dpnlab rollout``/``gradcam``
+(:mod:`dpnlab.rollout`) both look runs up here, so the lookup and the config rebuilt from the
+checkpoint are one code path. Messages name the key ``resume`` (the rollout commands rename it).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+from mlflow.tracking import MlflowClient
+
+from dpnlab.config import Config, ConfigError, validate
+from dpnlab.loop import CHECKPOINT, read_checkpoint  # noqa: F401  (CHECKPOINT: the run dir's file)
+from dpnlab.tracking import default_uri
+
+JOB = "job.json"       # in a run's dir: {"run_id", "tracking_uri", "runs_root"}
+
+
+def locate(target: str, uri: str | None) -> Path:
+    """``target`` as a path: itself (a run dir or a checkpoint file), or for an MLflow run id
+    (32 hex digits, no such file) the run's ``out_dir`` tag in the store at ``uri``."""
+    path = Path(target)
+    if path.exists() or not re.fullmatch(r"[0-9a-f]{32}", target):
+        return path
+    uri = uri or default_uri()
+    if uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).is_file():
+        raise ConfigError(f"resume: no MLflow run {target}: there is no store at {uri}")
+    try:
+        tags = MlflowClient(uri).get_run(target).data.tags
+    except Exception:
+        raise ConfigError(f"resume: no MLflow run {target} in {uri}") from None
+    if "out_dir" not in tags:
+        raise ConfigError(f"resume: MLflow run {target} has no out_dir tag (not a dpnlab run)")
+    return Path(tags["out_dir"])
+
+
+def saved_config(state: dict) -> Config:
+    """The config a checkpoint was trained with, validated as a new run's is."""
+    saved = state["config"]
+    task = saved["task"]
+    saved["task"] = {k: task[k] for k in ("name", "env_id", "experiment")} | task.get("kwargs", {})
+    try:
+        return validate(saved)
+    except ConfigError as err:
+        raise ConfigError(f"checkpoint {state['path']}: its config is invalid here ({err})") from None
+
+
+def job_uri(state: dict) -> str | None:
+    """The store the run was logged to, from ``job.json`` beside its checkpoint (None if unreadable)."""
+    try:
+        return json.loads((Path(state["path"]).parent / JOB).read_text())["tracking_uri"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def load(target: str, uri: str | None = None) -> tuple[Config, dict]:
+    """The checkpoint named by ``target`` and the config it was trained with (its store URI
+    filled from ``job.json`` for a checkpoint from before the URI was recorded)."""
+    state = read_checkpoint(locate(target, uri))
+    cfg = saved_config(state)
+    if not cfg.tracking.uri:
+        cfg.tracking.uri = job_uri(state) or cfg.tracking.uri
+    return cfg, state
