@@ -62,6 +62,8 @@ ui: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/python -m ruff check dpnlab tasks tests bench
+	# the layering declared in pyproject.toml ([tool.importlinter]): no import runs up a layer
+	$(BIN)/lint-imports
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

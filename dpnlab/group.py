@@ -27,20 +27,39 @@ import functools
 import logging
 import time
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
+import gymnasium as gym
 import numpy as np
+import torch
 
+from dpnlab.config import Config
 from dpnlab.envs import episode_seed, make_env
+from dpnlab.memory import Batch, Memory
 from dpnlab.metrics import Diverged, episode_outcome
 from dpnlab.precision import resolve_stack
 from dpnlab.seed_envs import SeedEnvs, wants_processes
 from dpnlab.stacked import StackedAgents, stackable
 
-if TYPE_CHECKING:
-    from dpnlab.loop import Run
-
 log = logging.getLogger(__name__)
+
+
+class Run(Protocol):
+    """What the group needs of a seed: a :class:`dpnlab.loop.Run` (the loop sits above the group,
+    which knows a run only by this shape, so the two never import each other)."""
+
+    cfg: Config
+    device: torch.device
+    env: gym.Env
+    agent: Any                  # an agent of dpnlab.agents
+    memory: Memory
+    state: Any                  # dpnlab.loop.LoopState
+    demo_batch: Batch | None
+    init_loss: float
+
+    def begin_iteration(self) -> None: ...
+
+    def end_iteration(self, rewards: list[float], evals: list[float], timers: dict, eval_timers: dict) -> dict: ...
 
 Outcome = dict[str, float] | Diverged
 

@@ -20,10 +20,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dpnlab import console, report_data
-from dpnlab.commands.common import read_parent
 from dpnlab.config import ConfigError, ReportConfig
 from dpnlab.report_data import METRIC_KEYS, summarize
 from dpnlab.report_figures import FIGURES, notes
+from dpnlab.runs import read_parent
 from dpnlab.tracking import Tracker, default_uri, git_commit, runs_root, sqlite_path
 
 if TYPE_CHECKING:   # pandas, matplotlib, scipy, mlflow are imported once the arguments are good

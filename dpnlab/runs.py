@@ -18,7 +18,19 @@ from dpnlab.config import Config, ConfigError, validate
 from dpnlab.loop import CHECKPOINT, read_checkpoint  # noqa: F401  (CHECKPOINT: the run dir's file)
 from dpnlab.tracking import default_uri
 
-JOB = "job.json"       # in a run's dir: {"run_id", "tracking_uri", "runs_root"}
+JOB = "job.json"       # in a run's dir, written at its start: {"run_id", "tracking_uri", "runs_root"}
+PARENT = "parent.json"     # in the sweep dir: the sweep's parent MLflow run {"run_id", "tracking_uri", "experiment"}
+
+
+def read_parent(sweep_dir: Path) -> dict | None:
+    """The sweep's parent run, from ``<sweep dir>/parent.json``: a file, so that jobs in other
+    processes (joblib, submitit) find it too. None when the sweep has none (it could not be
+    created) or the file is unreadable: the jobs then run unnested rather than fail."""
+    try:
+        parent = json.loads((Path(sweep_dir) / PARENT).read_text())
+    except (OSError, ValueError):
+        return None
+    return parent if isinstance(parent, dict) and parent.get("run_id") else None
 
 
 def locate(target: str, uri: str | None) -> Path:

@@ -5,14 +5,13 @@ Each command lives in its own module of this package; ``dpnlab.cli`` only parses
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
 
 from hydra.core.hydra_config import HydraConfig
 
-from dpnlab.runs import JOB  # noqa: F401  (written at a job's start: its MLflow run id, to mark killed jobs)
+from dpnlab.runs import JOB, PARENT, read_parent  # noqa: F401  (the run dir's and the sweep dir's files)
 from dpnlab.tracking import runs_root
 
 SUMMARY = "summary.json"   # a job's result, in its output dir (read by the sweep table)
@@ -49,20 +48,6 @@ def hydra_tags() -> dict[str, str]:
         if parent is not None:   # the sweep's parent run (dpnlab.commands.sweep): the UI nests the jobs under it
             tags["mlflow.parentRunId"] = parent["run_id"]
     return tags
-
-
-PARENT = "parent.json"     # in the sweep dir: the sweep's parent MLflow run {"run_id", "tracking_uri", "experiment"}
-
-
-def read_parent(sweep_dir: Path) -> dict | None:
-    """The sweep's parent run, from ``<sweep dir>/parent.json``: a file, so that jobs in other
-    processes (joblib, submitit) find it too. None when the sweep has none (it could not be
-    created) or the file is unreadable: the jobs then run unnested rather than fail."""
-    try:
-        parent = json.loads((Path(sweep_dir) / PARENT).read_text())
-    except (OSError, ValueError):
-        return None
-    return parent if isinstance(parent, dict) and parent.get("run_id") else None
 
 
 def explicit_overrides() -> list[str]:

@@ -11,7 +11,7 @@ from dpnlab.commands.common import JobState, fail
 from dpnlab.commands.guard import discard_own_dir
 from dpnlab.config import ConfigError, validate
 from dpnlab.demos import DemoError
-from dpnlab.loop import make_env
+from dpnlab.envs import make_env
 from dpnlab.tracking import runs_root
 
 

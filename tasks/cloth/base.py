@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from .drawing import draw_points
 from .markers import rasterize, segment
 from .primitive import PickAndDrop, PrimitiveParams
 from .render import ClothRenderer
@@ -354,6 +355,4 @@ class ClothEnv(gym.Env):
         """The current scene at ``render_size`` with the pick points (numbered circles) and
         drop points (numbered squares) drawn, for a person choosing an action."""
         img = self.renderer.render(self.data, self.render_size)
-        from .drawing import draw_points
-
         return draw_points(img, self.pick_points(), self.drop_points())

@@ -1,6 +1,6 @@
 """Numbered pick / drop points drawn over a scene image, for a person choosing an action.
 
-Uses matplotlib's Agg canvas (no display needed); imported only when a grid is drawn.
+Uses matplotlib's Agg canvas (no display needed), imported only when a grid is drawn.
 """
 
 from __future__ import annotations

@@ -1,0 +1,89 @@
+"""The layering (issue 17): the import-linter contracts in pyproject.toml hold, no dpnlab module is
+imported inside a function (the one late import is cli.py's dispatch, through importlib), and
+README's "Layout" lists the layers the contract declares."""
+
+from __future__ import annotations
+
+import ast
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import tomllib
+
+ROOT = Path(__file__).resolve().parents[1]
+START, END = "<!-- layers: checked against pyproject.toml by tests/test_layers.py -->", "<!-- /layers -->"
+
+
+def contracts() -> dict[str, dict]:
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    return {c["id"]: c for c in data["tool"]["importlinter"]["contracts"]}
+
+
+def short(layer: str, prefix: str) -> str:
+    return " | ".join(m.strip().removeprefix(prefix) for m in re.split(r"[|:]", layer))
+
+
+def test_contracts_kept():
+    exe = Path(sys.executable).with_name("lint-imports")
+    exe = str(exe) if exe.exists() else shutil.which("lint-imports")
+    if exe is None:
+        pytest.skip("import-linter is not installed (pip install -e '.[dev]')")
+    out = subprocess.run([exe, "--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+    assert f"{len(contracts())} kept, 0 broken" in out.stdout
+
+
+def test_no_function_local_imports_of_dpnlab():
+    """Modules import dpnlab at the top; a late import hides an import circle from a reader."""
+    found = []
+    for path in sorted([*(ROOT / "dpnlab").rglob("*.py"), *(ROOT / "tasks").rglob("*.py")]):
+        tree = ast.parse(path.read_text(), str(path))
+        for fn in ast.walk(tree):
+            if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            for node in ast.walk(fn):
+                if isinstance(node, ast.ImportFrom):
+                    names = [node.module or ""] if not node.level else ["." + (node.module or "")]
+                elif isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                else:
+                    continue
+                if any(n.startswith((".", "dpnlab")) for n in names):
+                    found.append(f"{path.relative_to(ROOT)}:{node.lineno} {fn.name}: {', '.join(names)}")
+    assert not found, "imports of dpnlab inside functions:\n" + "\n".join(found)
+
+
+def readme_layers() -> list[tuple[str, str]]:
+    text = (ROOT / "README.md").read_text()
+    assert START in text and END in text, "README.md lost its layers block"
+    block = text.split(START, 1)[1].split(END, 1)[0].strip().strip("`").strip()
+    entries: list[tuple[str, str]] = []
+    for line in block.splitlines():
+        if not line.strip():
+            continue
+        if line[0].isspace():    # a layer's description on its own line
+            entries[-1] = (entries[-1][0], (entries[-1][1] + " " + line.strip()).strip())
+            continue
+        parts = re.split(r"\s{2,}", line.strip(), maxsplit=1)
+        entries.append((parts[0], parts[1] if len(parts) > 1 else ""))
+    return entries
+
+
+def test_readme_layout_matches_the_contract():
+    layers = [short(layer, "dpnlab.") for layer in contracts()["layers"]["layers"]]
+    listed = readme_layers()
+    assert [layer for layer, _ in listed] == layers, (
+        "README 'Layout' lists other layers than pyproject.toml's contract; it should read, highest first:\n"
+        + "\n".join(layers))
+    commands = [short(layer, "dpnlab.commands.") for layer in contracts()["commands"]["layers"]]
+    described = dict(listed)["commands"]
+    assert [part.strip() for part in described.split(">")] == commands, (
+        "README 'Layout': the commands line should read " + "  >  ".join(commands))
+
+
+if __name__ == "__main__":   # the layers as the README block lists them
+    print("\n".join(short(layer, "dpnlab.") for layer in contracts()["layers"]["layers"]))
