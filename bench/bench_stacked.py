@@ -42,11 +42,10 @@ from typing import Any
 
 import common  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads libgomp)
 import torch
-from common import N_ACTIONS, OBS, describe, filled_memory, machine_info, peak_gflops, setup, write
+from common import N_ACTIONS, OBS, bench_cfg, describe, filled_memory, peak_gflops, start, write
 from torch import nn
 
 from dpnlab.agents import agent_class, dqn
-from dpnlab.config import compose
 from dpnlab.memory import Memory
 from dpnlab.stacked import StackedAgents, StackedForward
 
@@ -138,14 +137,12 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     extra_seeds = {int(s) for s in args.extra_seeds.split(",")}
     precisions, variants = args.precisions.split(","), args.variants.split(",")
-    setup(args.threads)
+    machine = start(args.threads)
 
-    cfg = compose([f"algo={args.algo}", "task=reacher", "task.experiment=bench", "device=cpu",
-                   f"threads={args.threads}", "learn.batch_size=32", f"learn.epochs={args.epochs}",
-                   f"learn.memory={max(args.memory, 32)}", "learn.loss_threshold=0"])
+    cfg = bench_cfg(args.algo, "device=cpu", f"threads={args.threads}", batch_size=32, epochs=args.epochs,
+                    memory=max(args.memory, 32), loss_threshold=0)
     memories = [filled_memory(args.memory, 100 + s) for s in range(max(seeds))]
     flops = forward_flops(agent_class(cfg.algo.family)(cfg, OBS, N_ACTIONS, torch.device("cpu"), 1).net)
-    machine = machine_info(args.threads)
     peak = peak_gflops(machine, cores=min(args.threads, machine["cores"] or args.threads))
     print(f"{describe(machine)}; {args.algo}, batch 32, |D|={args.memory}, U={args.epochs}, "
           f"forward {flops / 1e6:.1f} MFLOP/sample; peak ≈ {peak['fp32_gflops']:.0f} GFLOP/s fp32, "

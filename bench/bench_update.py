@@ -22,20 +22,14 @@ import time
 
 import common  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads libgomp)
 import torch
-from common import describe, filled_memory, machine_info, setup
+from common import bench_cfg, describe, filled_memory, start
 
 from dpnlab.agents import agent_class
-from dpnlab.config import compose
 from dpnlab.memory import Memory
 
 
-def make_cfg(algo: str, **learn):
-    return compose([f"algo={algo}", "task=reacher", "task.experiment=bench",
-                    *(f"learn.{k}={v}" for k, v in learn.items())])
-
-
 def timed_update(algo: str, memory: Memory, epochs: int, precompute: bool) -> tuple[float, int]:
-    cfg = make_cfg(algo, epochs=epochs, target_updates=2)
+    cfg = bench_cfg(algo, epochs=epochs, target_updates=2)
     agent = agent_class(cfg.algo.family)(cfg, (84, 84, 1), 25, torch.device("cpu"), 2400)
     t0 = time.perf_counter()
     agent.update(memory, cfg.learn.target_updates, precompute=precompute)
@@ -44,7 +38,7 @@ def timed_update(algo: str, memory: Memory, epochs: int, precompute: bool) -> tu
 
 def adam_rounds(algo: str, memory: Memory, epochs: int, rounds: int) -> dict[str, float]:
     """ms per gradient step of one UpdatePNetwork (N=1), fused Adam (ours) vs torch's default."""
-    cfg = make_cfg(algo, epochs=epochs, target_updates=1)
+    cfg = bench_cfg(algo, epochs=epochs, target_updates=1)
     agents = {}
     for kind in ("fused", "default"):
         agents[kind] = agent_class(cfg.algo.family)(cfg, (84, 84, 1), 25, torch.device("cpu"), 2400)
@@ -67,9 +61,9 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=5, help="U for the timed updates (Table 1 uses 80)")
     ap.add_argument("--rounds", type=int, default=4, help="alternating rounds of the Adam comparison")
     args = ap.parse_args()
-    setup(args.threads)
+    machine = start(args.threads)
     memory = filled_memory(450, seed=0)
-    print(f"{describe(machine_info(args.threads))}; |D|=450, batch 32, N=2, U={args.epochs}")
+    print(f"{describe(machine)}; |D|=450, batch 32, N=2, U={args.epochs}")
     rows = []
     for algo in ("dpn", "ddpn"):
         timed_update(algo, memory, 1, True)  # warm-up

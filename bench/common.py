@@ -29,6 +29,8 @@ if "torch" in sys.modules and "OMP_WAIT_POLICY" not in os.environ:
     print("bench/common.py: imported after torch, OMP_WAIT_POLICY=PASSIVE comes too late", file=sys.stderr)
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+from dpnlab.config import compose  # noqa: E402  (loads no torch: the contract "fast-fail", pyproject.toml)
+
 ROOT = Path(__file__).resolve().parents[1]
 OUT_DIR = ROOT / "runs" / "bench"
 OBS = (84, 84, 1)          # the reacher's image
@@ -46,6 +48,19 @@ def setup(threads: int, seed: int = 0) -> None:
         pass
     torch.manual_seed(seed)
     np.random.seed(seed)
+
+
+def start(threads: int, seed: int = 0) -> dict[str, Any]:
+    """The preamble of an update bench: :func:`setup`, then what the figures are measured on."""
+    setup(threads, seed)
+    return machine_info(threads)
+
+
+def bench_cfg(algo: str, *overrides: str, **learn: Any):
+    """Table 1's shape (reacher 5-DOF, 84×84×1 obs, 25 actions) for ``algo``, filed under the
+    experiment ``bench``; ``learn`` sets ``learn.<key>``."""
+    return compose([f"algo={algo}", "task=reacher", "task.experiment=bench", *overrides,
+                    *(f"learn.{k}={v}" for k, v in learn.items())])
 
 
 def cpu_info() -> dict[str, Any]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import inspect
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -293,6 +294,23 @@ def check_task_kwargs(task: TaskConfig) -> None:
     for key in task.kwargs:
         if key not in known:
             raise ConfigError(f"task.{key}: not a parameter of {task.env_id} (known: {', '.join(known)})")
+
+
+def key_values(argv: Sequence[str], known: Sequence[str], command: str,
+               error: type[Exception] = ConfigError) -> list[tuple[str, str]]:
+    """The ``key=value`` arguments of a command that is no Hydra job (``report``, ``claims``,
+    ``rollout``, ``gradcam``), in order. Values are taken verbatim: an MLflow filter string is
+    full of quotes and ``=``, which Hydra's override grammar would try to parse. A malformed
+    item or a key not in ``known`` is one ``error`` line naming it."""
+    pairs = []
+    for item in argv:
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise error(f"{item!r}: expected key=value (keys: {', '.join(known)})")
+        if key not in known:
+            raise error(f"{key}: unknown key for dpnlab {command} (known: {', '.join(known)})")
+        pairs.append((key, value))
+    return pairs
 
 
 def to_flat_params(cfg: Config) -> dict[str, str]:

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dpnlab import console, report_data
-from dpnlab.config import ConfigError, ReportConfig
+from dpnlab.config import ConfigError, ReportConfig, key_values
 from dpnlab.report_data import METRIC_KEYS, summarize
 from dpnlab.report_figures import FIGURES, notes
 from dpnlab.runs import read_parent
@@ -57,12 +57,7 @@ def parse_args(argv: list[str]) -> Options:
     report: dict[str, Any] = {}
     tracking: dict[str, Any] = {}
     experiments: list[str] = []
-    for arg in argv:
-        key, eq, value = arg.partition("=")
-        if not eq:
-            raise ConfigError(f"{arg}: expected key=value (keys: {', '.join(known)})")
-        if key not in known:
-            raise ConfigError(f"{key}: unknown key for dpnlab report (known: {', '.join(known)})")
+    for key, value in key_values(argv, known, "report"):
         section, name = key.split(".", 1)
         value_or_none = None if value.strip().lower() in ("", "null", "none") else value
         if key == "report.experiment":

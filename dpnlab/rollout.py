@@ -30,7 +30,7 @@ import numpy as np
 
 from dpnlab import runs
 from dpnlab.agents import agent_class
-from dpnlab.config import Config, ConfigError
+from dpnlab.config import Config, ConfigError, key_values
 from dpnlab.envs import episode_seed, make_env, resolve_device
 from dpnlab.figures import (  # noqa: F401  (the pictures' names, reached from here by the tests and callers)
     GIF_MS,
@@ -65,14 +65,7 @@ GRID_SCALE = 3        # Grad-CAM grid: nearest-neighbour upscaling of the 84 px 
 # ---------------------------------------------------------------------------- arguments
 def parse_args(argv: Sequence[str], keys: Sequence[str] = KEYS) -> dict[str, str]:
     """``key=value`` pairs of ``keys``, checked; ``run`` is required."""
-    args: dict[str, str] = {}
-    for item in argv:
-        key, eq, value = item.partition("=")
-        if not eq:
-            raise InputError(f"{item!r}: expected key=value (keys: {', '.join(keys)})")
-        if key not in keys:
-            raise InputError(f"{key}: unknown key (known: {', '.join(keys)})")
-        args[key] = value
+    args = dict(key_values(argv, keys, "gradcam" if "target" in keys else "rollout", error=InputError))
     if args.get("target", DEFAULT_TARGET) not in TARGETS:
         raise InputError(f"target: must be one of {', '.join(TARGETS)}, got {args['target']!r}")
     if not args.get("run"):
