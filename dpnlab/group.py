@@ -12,7 +12,7 @@ own MLflow run and checkpoint — and advances them together, one iteration at a
   faster: :func:`dpnlab.precision.resolve_stack`), else seed by seed.
 
 Each seed sees exactly what it would see alone: the same episode seeds
-(:func:`dpnlab.loop.episode_seed` of its own seed), the same order of its RNG draws, the same
+(:func:`dpnlab.envs.episode_seed` of its own seed), the same order of its RNG draws, the same
 updates (``tests/test_group.py`` checks a 2-seed group against two single runs). A seed that
 diverges is reported and dropped; the others go on (``Group.iteration`` returns the
 :class:`~dpnlab.metrics.Diverged` for it instead of metrics).

@@ -16,7 +16,7 @@ one and returns exactly what ``env.step`` returned.
 
 Workers are started with the ``spawn`` context (a forked child cannot set up EGL once the parent
 has rendered a cloth env), so every ``env_fn`` is pickled (with cloudpickle: lambdas and
-``functools.partial(dpnlab.loop.make_env, cfg)`` both work; the child imports the modules the
+``functools.partial(dpnlab.envs.make_env, cfg)`` both work; the child imports the modules the
 function comes from). ``MUJOCO_GL`` and ``PYOPENGL_PLATFORM`` are passed on as the parent has
 them, BLAS/OpenMP threads are 1 unless the parent's environment sets them. Workers ignore
 SIGINT (the parent handles Ctrl-C and closes them), exit when their pipe closes (the parent

@@ -55,9 +55,9 @@ def train(cfg: Config, out_dir: Path | None = None, resume_state: dict | None = 
     out_dir.mkdir(parents=True, exist_ok=True)
     with run_dir_lock(out_dir):
         (member,) = train_members(cfg, [(cfg, out_dir, resume_state)])
-    if member.diverged is not None:   # a single run's divergence is the job's (exit code 3)
-        raise member.diverged
-    return write_summary(member)
+        if member.diverged is not None:   # a single run's divergence is the job's (exit code 3)
+            raise member.diverged
+        return write_summary(member)
 
 
 def _mlflow_status(cfg: Config, run_id: str) -> str | None:
