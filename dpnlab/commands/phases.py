@@ -128,7 +128,7 @@ def guarded(members: Sequence[Member]) -> Iterator[None]:
 def run_phases(cfg: Config, members: Sequence[Member], group_tags: dict[str, str] | None = None) -> None:
     """Start (or continue) each member's MLflow run, initialise, iterate, upload."""
     for m in members:
-        _start(m, group_tags or {})
+        _start(m.run.cfg, m, group_tags or {})
     # after the checkpoints are loaded: it imports their state
     group = Group([m.run for m in members], precision=members[0].run.precision)
     try:
@@ -222,8 +222,9 @@ def _diverged(m: Member, err: Exception, cfg: Config) -> None:
     m.end(err)
 
 
-def _start(m: Member, group_tags: dict[str, str]) -> None:
-    """A new MLflow run (params, tags, job.json, the iteration-0 checkpoint), or the resumed one."""
+def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
+    """A new MLflow run of ``cfg`` (the member's: params, tags, job.json, the iteration-0
+    checkpoint), or the resumed one."""
     run, tracker = m.run, m.tracker
     if m.resume_state is not None:
         m.phase("resume")
@@ -231,7 +232,7 @@ def _start(m: Member, group_tags: dict[str, str]) -> None:
         tracker.attach(m.resume_state["run_id"])
         tracker.log_missing(run.state.history)
         return
-    c = run.cfg
+    c = cfg
     name = f"{c.algo.name}-eta{c.eta:g}-s{c.seed}"
     tags = {"mlflow.source.git.commit": git_commit(), "git_commit": git_commit(), "algo": c.algo.name,
             "task": c.task.name, "init": c.init.name, "status": "running",
