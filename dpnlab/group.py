@@ -12,7 +12,7 @@ own MLflow run and checkpoint — and advances them together, one iteration at a
   faster: :func:`dpnlab.precision.resolve_stack`), else seed by seed.
 
 Each seed sees exactly what it would see alone: the same episode seeds
-(:func:`dpnlab.loop.episode_seed` of its own seed), the same order of its RNG draws, the same
+(:func:`dpnlab.envs.episode_seed` of its own seed), the same order of its RNG draws, the same
 updates (``tests/test_group.py`` checks a 2-seed group against two single runs). A seed that
 diverges is reported and dropped; the others go on (``Group.iteration`` returns the
 :class:`~dpnlab.metrics.Diverged` for it instead of metrics).
@@ -27,18 +27,39 @@ import functools
 import logging
 import time
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
+import gymnasium as gym
 import numpy as np
+import torch
 
-from dpnlab.agents import dpn, dqn
+from dpnlab.config import Config
+from dpnlab.envs import episode_seed, make_env
+from dpnlab.memory import Batch, Memory
 from dpnlab.metrics import Diverged, episode_outcome
 from dpnlab.precision import resolve_stack
-
-if TYPE_CHECKING:
-    from dpnlab.loop import Run
+from dpnlab.seed_envs import SeedEnvs, wants_processes
+from dpnlab.stacked import StackedAgents, stackable
 
 log = logging.getLogger(__name__)
+
+
+class Run(Protocol):
+    """What the group needs of a seed: a :class:`dpnlab.loop.Run` (the loop sits above the group,
+    which knows a run only by this shape, so the two never import each other)."""
+
+    cfg: Config
+    device: torch.device
+    env: gym.Env
+    agent: Any                  # an agent of dpnlab.agents
+    memory: Memory
+    state: Any                  # dpnlab.loop.LoopState
+    demo_batch: Batch | None
+    init_loss: float
+
+    def begin_iteration(self) -> None: ...
+
+    def end_iteration(self, rewards: list[float], evals: list[float], timers: dict, eval_timers: dict) -> dict: ...
 
 Outcome = dict[str, float] | Diverged
 
@@ -49,19 +70,10 @@ def new_timers() -> dict:
     return {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0, "outcomes": []}
 
 
-def stackable(run: Run) -> bool:
-    """Whether a seed's updates can run in the stacked pass: the plain DQN/DPN agents (the
-    baselines' own ``update`` differs) under Algorithm 1's schedules (not DQN's per-step one)."""
-    return type(run.agent) in (dqn.Agent, dpn.Agent) and run.cfg.learn.update_every != "step"
-
-
 class Group:
     """S runs of one configuration (different seeds) advanced together."""
 
     def __init__(self, runs: Sequence[Run], precision: str = "fp32", processes: bool | None = None):
-        from dpnlab.loop import make_env
-        from dpnlab.seed_envs import SeedEnvs, wants_processes
-
         self.runs = list(runs)
         self.S = len(self.runs)
         self.cfg = self.runs[0].cfg               # what the seeds share (their own cfg differs in seed only)
@@ -69,8 +81,7 @@ class Group:
         self.precision = precision
         self.stacked = None
         stack = resolve_stack(self.cfg.learn.stack, self.runs[0].device, precision)
-        if all(stackable(r) for r in self.runs) and stack != "off" and (self.S > 1 or precision != "fp32"):
-            from dpnlab.stacked import StackedAgents
+        if all(stackable(r.agent, r.cfg) for r in self.runs) and stack != "off" and (self.S > 1 or precision != "fp32"):
             self.stacked = StackedAgents([r.agent for r in self.runs], precision=precision, forward=stack)
         elif precision != "fp32":
             raise ValueError("precision: bf16 runs in the stacked Algorithm-1 update only")
@@ -235,7 +246,6 @@ class Group:
         """One iteration of every live seed: M episodes (updating per episode/step/iteration),
         the greedy evaluation, the metrics. Seed index → its metrics, or its :class:`Diverged`
         (numbered with the iteration it happened in)."""
-        from dpnlab.loop import episode_seed
         cfg = self.cfg
         idx = self.live()
         timers = {i: new_timers() for i in idx}
