@@ -92,6 +92,9 @@ class Group:
         else:
             fns = [(lambda env=r.env: env) for r in self.runs]
         self.envs = SeedEnvs(fns, processes=processes)
+        if processes:   # each seed steps its own worker's env: the one built here (for the spaces and
+            for r in self.runs:   # the demonstrations) would hold its simulation and EGL context for nothing
+                r.env.close()
 
     def close(self) -> None:
         self.envs.close()

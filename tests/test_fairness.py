@@ -133,3 +133,27 @@ def test_a_seed_that_diverges_while_acting_stops_alone(greedy, tmp_path):
     for got, exp in zip([o[0] for o in outs], want):
         assert {k: v for k, v in got.items() if not k.startswith("time/")} == \
                {k: v for k, v in exp.items() if not k.startswith("time/")}
+
+
+def test_a_group_in_worker_processes_closes_the_envs_it_does_not_step(tmp_path):
+    """The parent-side env of each seed (built for the spaces and the demonstrations) is closed
+    once the workers step their own: a cloth env holds a simulation and an EGL context."""
+    cfg = compose([*BASE, "algo=ddpn", "seeds=[0,1]"])
+    runs = [Run(seed_config(cfg, s), tmp_path) for s in cfg.seeds]
+    closed = []
+    for k, r in enumerate(runs):
+        r.env.close = lambda k=k: closed.append(k)
+    group = Group(runs, processes=True)
+    try:
+        assert closed == [0, 1]
+        assert not isinstance(group.iteration()[0], Diverged)   # the workers' envs step on
+    finally:
+        group.close()
+    in_process = [Run(seed_config(cfg, s), tmp_path) for s in cfg.seeds]
+    kept = []
+    for r in in_process:
+        r.env.close = lambda: kept.append(1)
+    same = Group(in_process, processes=False)
+    assert kept == []                                           # stepped in-process: kept open
+    same.close()
+    assert kept == [1, 1]                                       # ... until the group closes
