@@ -6,6 +6,7 @@ Each test runs in its own temporary working directory (its own ``runs/`` store).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -129,20 +130,27 @@ BUSY_STOP = """
 """
 
 
+@contextlib.contextmanager
 def _busy_child(tmp_path: Path, limit: float):
-    """A child writing metrics, then the store locked by this test (another process's write)."""
+    """A child writing metrics, then the store locked by this test (another process's write);
+    the child killed if still alive and the lock released at the end."""
     (tmp_path / "runs").mkdir()
     proc = python(BUSY_STOP, tmp_path, str(tmp_path), str(limit))
     assert proc.stdout.readline().strip() == "started", proc.communicate()[1][-3000:]
     con = sqlite3.connect(tmp_path / "runs" / "mlflow.db", timeout=30, isolation_level=None)
     con.execute("BEGIN EXCLUSIVE")
     time.sleep(0.5)                    # the child is now blocked in a write (sqlite's busy wait, in C)
-    return proc, con
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        con.rollback()
+        con.close()
 
 
 def test_a_second_signal_ends_a_stop_that_waits_on_a_busy_store_at_once(tmp_path):
-    proc, con = _busy_child(tmp_path, limit=600)
-    try:
+    with _busy_child(tmp_path, limit=600) as proc:
         proc.send_signal(signal.SIGTERM)
         time.sleep(1.5)
         assert proc.poll() is None                       # the first: the write is not cut in half
@@ -150,11 +158,6 @@ def test_a_second_signal_ends_a_stop_that_waits_on_a_busy_store_at_once(tmp_path
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=20)
         took = time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        con.rollback()
-        con.close()
     assert proc.returncode == 143, err[-2000:]
     assert took < 3.0, took
     lines = error_lines(err)
@@ -164,17 +167,11 @@ def test_a_second_signal_ends_a_stop_that_waits_on_a_busy_store_at_once(tmp_path
 
 def test_a_stop_on_a_store_that_stays_busy_is_bounded(tmp_path):
     """No second signal: the stop still ends within STOP_LIMIT (here 4 s, default 60 s)."""
-    proc, con = _busy_child(tmp_path, limit=4)
-    try:
+    with _busy_child(tmp_path, limit=4) as proc:
         t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
         took = time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        con.rollback()
-        con.close()
     assert proc.returncode == 130, err[-2000:]
     assert took < 8.0, took
     assert "dpnlab: SIGINT stop took over 4 s: exiting now" in err
