@@ -38,6 +38,7 @@ learn:
   diverge_above: 1.0e6  # |loss|, |P|/|Q| or Bellman error above this (or NaN/inf) stops the run as diverged
   precision: fp32     # fp32 | bf16 | auto: bf16 autocast for the updates' network passes (fp32 weights and signals)
   stack: auto         # auto | off | vmap | grouped: a group's updates in one stacked pass, or seed by seed (README)
+  parallel_seeds: auto  # auto | n: seeds updated at once, one torch thread each (CPU, seed by seed; auto = min(S, threads))
 
 tracking:
   uri: null           # null = sqlite:///<abs>/runs/mlflow.db ; or http://host:port

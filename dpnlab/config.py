@@ -54,6 +54,7 @@ class LearnConfig:
     diverge_above: float = 1.0e6
     precision: str = "fp32"   # fp32 | bf16 | auto: the network passes of the updates (dpnlab.precision)
     stack: str = "auto"       # auto | off | vmap | grouped: a group's updates stacked or seed by seed
+    parallel_seeds: str = "auto"  # auto | n >= 1: seeds of a group updated at once, one torch thread each
 
 
 @dataclass
@@ -182,6 +183,9 @@ def validate(cfg: DictConfig | dict) -> Config:
            "must be step, episode or iteration", L.update_every)
     _check(L.precision in ("fp32", "bf16", "auto"), "learn.precision", "must be fp32, bf16 or auto", L.precision)
     _check(L.stack in ("auto", "off", "vmap", "grouped"), "learn.stack", "must be auto, off, vmap or grouped", L.stack)
+    L.parallel_seeds = str(L.parallel_seeds)
+    _check(L.parallel_seeds == "auto" or (L.parallel_seeds.isdigit() and int(L.parallel_seeds) >= 1),
+           "learn.parallel_seeds", "must be auto or an integer >= 1", L.parallel_seeds)
     A = c.algo
     _check(A.operator in ("lse", "boltzmann"), "algo.operator", "must be lse or boltzmann", A.operator)
     _check(A.loss in ("mse", "huber"), "algo.loss", "must be mse or huber", A.loss)

@@ -9,11 +9,15 @@ own MLflow run and checkpoint — and advances them together, one iteration at a
 * every UpdatePNetwork runs for all seeds in one stacked pass (:class:`dpnlab.stacked.StackedAgents`)
   when the agents allow it (DQN/DPN families under Algorithm 1's schedules) and ``learn.stack``
   asks for it (``auto``: on CUDA and for bf16; on a CPU in fp32 seed by seed, which measured
-  faster: :func:`dpnlab.precision.resolve_stack`), else seed by seed.
+  faster: :func:`dpnlab.precision.resolve_stack`), else seed by seed — on a CPU with two or
+  more threads given to the job, ``learn.parallel_seeds`` seeds at once, each in a thread of its
+  own with one torch thread (:class:`SeedThreads`; one thread per update does more work per core
+  than two: :func:`dpnlab.precision.resolve_parallel`).
 
 Each seed sees exactly what it would see alone: the same episode seeds
 (:func:`dpnlab.envs.episode_seed` of its own seed), the same order of its RNG draws, the same
-updates (``tests/test_group.py`` checks a 2-seed group against two single runs). A seed that
+updates (``tests/test_group.py`` checks a 2-seed group against two single runs; a seed updated
+in a thread of its own computes as a run with ``threads=1`` does). A seed that
 diverges is reported and dropped; the others go on (``Group.iteration`` returns the
 :class:`~dpnlab.metrics.Diverged` for it instead of metrics).
 
@@ -25,8 +29,11 @@ from __future__ import annotations
 
 import functools
 import logging
+import queue
+import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -37,7 +44,7 @@ from dpnlab.config import Config
 from dpnlab.envs import episode_seed, make_env
 from dpnlab.memory import Batch, Memory
 from dpnlab.metrics import Diverged, episode_outcome
-from dpnlab.precision import resolve_stack
+from dpnlab.precision import resolve_parallel, resolve_stack
 from dpnlab.seed_envs import SeedEnvs, wants_processes
 from dpnlab.stacked import StackedAgents, stackable
 
@@ -70,6 +77,49 @@ def new_timers() -> dict:
     return {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0, "outcomes": []}
 
 
+class SeedThreads:
+    """``n`` daemon threads, one torch thread each, that run the seeds' updates side by side.
+
+    torch releases the GIL inside its ops, so two updates on two threads use two cores. The
+    threads are daemons and are told nothing on a stop: Ctrl-C/SIGTERM lands in the main thread
+    (waiting on a result), which ends the runs at the last checkpoint; an update still running
+    here is abandoned with the process, never awaited (at Table 1 one lasts about a minute)."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self._tasks: queue.SimpleQueue = queue.SimpleQueue()
+        ready = threading.Barrier(n + 1)
+        for k in range(n):
+            threading.Thread(target=self._work, args=(ready,), name=f"dpnlab-seed-{k}", daemon=True).start()
+        ready.wait()   # every thread has its one torch thread before any work is handed out
+
+    def _work(self, ready: threading.Barrier) -> None:
+        torch.set_num_threads(1)   # this thread's own OpenMP setting; the main thread keeps its own
+        ready.wait()
+        while True:
+            task = self._tasks.get()
+            if task is None:
+                return
+            fn, future = task
+            if future.set_running_or_notify_cancel():
+                try:
+                    future.set_result(fn())
+                except BaseException as err:   # delivered to the caller by Future.result()
+                    future.set_exception(err)
+
+    def map(self, fns: Sequence[Callable[[], Any]]) -> list[Future]:
+        futures = []
+        for fn in fns:
+            future: Future = Future()
+            self._tasks.put((fn, future))
+            futures.append(future)
+        return futures
+
+    def close(self) -> None:
+        for _ in range(self.n):
+            self._tasks.put(None)
+
+
 class Group:
     """S runs of one configuration (different seeds) advanced together."""
 
@@ -85,6 +135,9 @@ class Group:
             self.stacked = StackedAgents([r.agent for r in self.runs], precision=precision, forward=stack)
         elif precision != "fp32":
             raise ValueError("precision: bf16 runs in the stacked Algorithm-1 update only")
+        workers = resolve_parallel(self.cfg.learn.parallel_seeds, self.runs[0].device, self.S,
+                                   self.cfg.threads, self.stacked is not None)
+        self.threads = SeedThreads(workers) if workers > 1 else None
         if processes is None:
             processes = self.S > 1 and wants_processes(self.runs[0].env)
         if processes:
@@ -98,6 +151,29 @@ class Group:
 
     def close(self) -> None:
         self.envs.close()
+        if self.threads is not None:
+            self.threads.close()
+
+    def each(self, idx: list[int], fn: Callable[[int], Any]) -> tuple[dict[int, Any], dict[int, Diverged]]:
+        """``fn(i)`` for every seed ``i`` of ``idx``: one after another, or side by side in
+        :class:`SeedThreads`. Seed → result, and seed → its :class:`Diverged`; any other error is
+        raised (the first seed's, after every seed has ended)."""
+        def guarded(i: int) -> tuple[Any, Diverged | None]:
+            try:
+                return fn(i), None
+            except Diverged as err:
+                return None, err
+        if self.threads is None or len(idx) < 2:
+            outs = [guarded(i) for i in idx]
+        else:
+            futures = self.threads.map([functools.partial(guarded, i) for i in idx])
+            errors = [f.exception() for f in futures]   # waits for all: no seed is left mid-update
+            for err in errors:
+                if err is not None:
+                    raise err
+            outs = [f.result() for f in futures]
+        results = {i: r for i, (r, err) in zip(idx, outs) if err is None}
+        return results, {i: err for i, (_, err) in zip(idx, outs) if err is not None}
 
     def live(self) -> list[int]:
         return [i for i in range(self.S) if self.alive[i]]
@@ -200,12 +276,7 @@ class Group:
         losses: dict[int, float] = {}
         diverged: dict[int, Diverged] = {}
         if self.stacked is None:
-            for i in idx:
-                try:
-                    losses[i] = self.runs[i].agent.update(self.runs[i].memory, n_updates)
-                except Diverged as err:
-                    diverged[i] = err
-            return losses, diverged
+            return self.each(idx, lambda i: self.runs[i].agent.update(self.runs[i].memory, n_updates))
         by_size: dict[int, list[int]] = {}
         for i in idx:   # equal |D| in one pass; sizes differ only when an episode was cut short
             by_size.setdefault(len(self.runs[i].memory), []).append(i)
@@ -229,13 +300,10 @@ class Group:
         if self.cfg.learn.init_updates <= 0:
             return {}
         if self.stacked is None:
-            diverged = {}
-            for i in idx:
-                try:
-                    self.runs[i].init_loss = self.runs[i].agent.initialise(self.runs[i].memory,
-                                                                           self.cfg.learn.init_updates)
-                except Diverged as err:
-                    diverged[i] = err
+            losses, diverged = self.each(idx, lambda i: self.runs[i].agent.initialise(self.runs[i].memory,
+                                                                                       self.cfg.learn.init_updates))
+            for i, loss in losses.items():
+                self.runs[i].init_loss = loss
             return diverged
         losses, diverged = self._update(idx, self.cfg.learn.init_updates)
         for i in idx:
@@ -287,15 +355,10 @@ class Group:
             for i in now:
                 evals[i].append(res[i])
         going(eval_timers)
-        out: dict[int, Outcome] = {}
-        for i in idx:
-            if i in failed:
-                out[i] = failed[i]
-                continue
-            try:
-                out[i] = self.runs[i].end_iteration(rewards[i], evals[i], timers[i], eval_timers[i])
-            except Diverged as err:
-                out[i] = err
+        # the metrics' passes over D, side by side like the updates
+        metrics, bad = self.each([i for i in idx if i not in failed],
+                                 lambda i: self.runs[i].end_iteration(rewards[i], evals[i], timers[i], eval_timers[i]))
+        out: dict[int, Outcome] = {i: failed.get(i) or bad.get(i) or metrics[i] for i in idx}
         for i, res in out.items():
             if isinstance(res, Diverged):
                 res.iteration = res.iteration or self.runs[i].state.iteration + 1

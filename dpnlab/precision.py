@@ -1,4 +1,4 @@
-"""``learn.precision`` (fp32, bf16 or auto) and ``learn.stack``: how the updates' network passes run.
+"""``learn.precision`` (fp32, bf16 or auto), ``learn.stack`` and ``learn.parallel_seeds``: how the updates run.
 
 What was measured (DESIGN.md "Performance notes", issue 8; a Sapphire-Rapids-class Xeon with
 AMX-BF16 and AVX512-BF16, 2 threads, idle, DPN net, one gradient step per 32 samples): batch
@@ -108,3 +108,22 @@ def resolve_stack(name: str, device: torch.device, precision: str) -> str:
     if torch.device(device).type == "cuda":
         return "vmap"
     return "grouped" if precision == "bf16" else "off"
+
+
+def resolve_parallel(name: str, device: torch.device, seeds: int, threads: int, stacked: bool) -> int:
+    """``learn.parallel_seeds``: how many seeds of a group run their (seed-by-seed) updates at
+    once, each in a thread of its own with one torch thread. 1 = one after another with
+    ``threads`` torch threads each (what a group did before).
+
+    ``auto`` follows what was measured: on a CPU one torch thread per update does more work per
+    core than two (a Nature-CNN step at batch 32 is too small to split well: DDPN 26.3 ms a step
+    on one thread against 20.9 ms on two, bench/bench_update.py), so with ``threads`` cores given
+    to the job, ``min(S, threads)`` seeds are updated side by side (bench/bench_seeds.py). On
+    CUDA, or when the group's update is stacked (one pass for every seed), it is 1: there is
+    nothing to run beside it. A number is taken as asked (capped at S).
+    """
+    if name != "auto":
+        return max(1, min(int(name), seeds))
+    if stacked or torch.device(device).type != "cpu":
+        return 1
+    return max(1, min(seeds, threads))

@@ -243,3 +243,66 @@ def test_cloth_group_steps_its_envs_in_worker_processes_and_equals_single_runs(t
         assert out[k]["train/avg_reward"] == ref_hist[0]["train/avg_reward"]
         assert out[k]["eval/avg_reward"] == ref_hist[0]["eval/avg_reward"]
         assert runs[k].state.samples == 3
+
+
+@pytest.mark.parametrize("algo,init", [("ddpn", "demo"), ("dqn_episode", "none")])
+def test_seeds_updated_side_by_side_equal_one_thread_single_runs(algo, init, tmp_path):
+    """threads=2 on a CPU: learn.parallel_seeds=auto updates the two seeds at once, one torch
+    thread each (dpnlab.group.SeedThreads). Each seed computes exactly what a single run with
+    threads=1 does — every metric, every weight — and the main thread keeps its two threads."""
+    cfg = compose([*BASE, f"algo={algo}", f"init={init}", "seeds=[0,1]", "threads=2"])
+    runs = [Run(seed_config(cfg, s), tmp_path) for s in cfg.seeds]
+    group = Group(runs)
+    assert group.stacked is None and group.threads is not None and group.threads.n == 2
+    try:
+        assert not group.initialise()
+        outs = [group.iteration() for _ in range(cfg.iterations)]
+        assert torch.get_num_threads() == 2
+    finally:
+        group.close()
+    one = compose([*BASE, f"algo={algo}", f"init={init}", "seeds=[0,1]", "threads=1"])
+    for k, seed in enumerate(cfg.seeds):
+        ref, ref_hist = _single(one, seed, tmp_path)
+        assert runs[k].init_loss == ref.init_loss or (math.isnan(ref.init_loss) and math.isnan(runs[k].init_loss))
+        for got, want in zip([o[k] for o in outs], ref_hist):
+            assert {key: v for key, v in got.items() if not key.startswith("time/")} == \
+                   {key: v for key, v in want.items() if not key.startswith("time/")}
+        assert _max_diff(runs[k].agent.net, ref.agent.net) == 0.0
+        assert _max_diff(runs[k].agent.target, ref.agent.target) == 0.0
+
+
+def test_a_diverged_seed_stops_alone_side_by_side(tmp_path):
+    """The side-by-side path reports a seed's divergence as the seed-by-seed path does: that seed
+    alone, the other's update completed and equal to its single run."""
+    cfg = compose([*BASE, "algo=ddpn", "seeds=[0,1]", "iterations=2", "threads=2"])
+    runs = [Run(seed_config(cfg, s), tmp_path) for s in cfg.seeds]
+    group = Group(runs)
+    try:
+        group.iteration()
+        runs[1].memory.rewards[:] = math.inf
+        second = group.iteration()
+    finally:
+        group.close()
+    assert isinstance(second[1], Diverged) and "non-finite" in second[1].reason
+    assert not isinstance(second[0], Diverged) and group.alive == [True, False]
+    ref, _ = _single(compose([*BASE, "algo=ddpn", "iterations=2", "threads=1"]), 0, tmp_path)
+    assert _max_diff(runs[0].agent.net, ref.agent.net) == 0.0
+
+
+def test_parallel_seeds_choice():
+    """auto: min(S, threads) on a CPU when the update is seed by seed; 1 when it is stacked or
+    on CUDA; a number is capped at S. A bad value is one line naming the key."""
+    from dpnlab.config import ConfigError
+    from dpnlab.precision import resolve_parallel
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert resolve_parallel("auto", cpu, 4, 2, False) == 2
+    assert resolve_parallel("auto", cpu, 1, 2, False) == 1
+    assert resolve_parallel("auto", cpu, 4, 1, False) == 1
+    assert resolve_parallel("auto", cpu, 4, 2, True) == 1
+    assert resolve_parallel("auto", cuda, 4, 2, False) == 1
+    assert resolve_parallel("3", cpu, 2, 1, False) == 2
+    assert resolve_parallel("1", cpu, 4, 2, False) == 1
+    with pytest.raises(ConfigError, match="learn.parallel_seeds"):
+        compose(["learn.parallel_seeds=0"])
+    with pytest.raises(ConfigError, match="learn.parallel_seeds"):
+        compose(["learn.parallel_seeds=two"])
