@@ -12,9 +12,10 @@ first three: 150, 300, 450 transitions), in one process:
    minibatches as the real iteration, the teaching signals and Eq. 18's backups included;
 3. **inside dpnlab train**: the real command for the same iterations, read from its MLflow
    store: ``time/update_s`` (the updates alone) and the iteration's wall time less its env
-   time (``time/env_s``: the simulator's share, which is not the loop's): the updates plus
-   everything else that is ours (the greedy evaluation's acting, the metrics' passes over D,
-   the checkpoint, the store, the progress display).
+   time (``time/env_s`` + ``time/eval_env_s``, the training episodes' and the greedy
+   evaluation's: the simulator's share, which is not the loop's): the updates plus everything
+   else that is ours (acting, the metrics' passes over D, the checkpoint, the store, the
+   progress display).
 
 Printed per iteration (the first pays the first-call warm-up and is shown, not used): ms per
 gradient step of each and the ratios 3/2 (issue 16's target: ≤ 1.1×) and 2/1. Figures 1 and 2
@@ -39,7 +40,7 @@ from dpnlab.agents import agent_class
 from dpnlab.config import compose
 from dpnlab.envs import make_env
 
-METRICS = ("time/update_s", "time/env_s")
+METRICS = ("time/update_s", "time/env_s", "time/eval_env_s")
 
 
 def memory_sizes(learn, iterations: int) -> list[list[int]]:
@@ -111,8 +112,9 @@ def inside_train(task: str, iterations: int, epochs: int, threads: int) -> dict[
     (run,) = res["runs"]
     ends = [h[1] for h in run["metrics"]["time/update_s"]]
     walls = [(b - a) / 1000 for a, b in zip([run["start_ms"], *ends], ends)]
+    env = [a[2] + b[2] for a, b in zip(run["metrics"]["time/env_s"], run["metrics"]["time/eval_env_s"])]
     return {"wall_s": walls, "update_s": [h[2] for h in run["metrics"]["time/update_s"]],
-            "env_s": [h[2] for h in run["metrics"]["time/env_s"]], "process_wall_s": res["process_wall_s"]}
+            "env_s": env, "process_wall_s": res["process_wall_s"]}
 
 
 def measure_task(task: str, iterations: int, epochs: int, threads: int) -> dict[str, Any]:

@@ -147,6 +147,7 @@ class Run:
         metrics = {"train/avg_reward": float(np.mean(rewards)), "eval/avg_reward": float(np.mean(evals)),
                    "loss": float(np.mean(losses)) if losses else math.nan,
                    "time/env_s": timers["env"], "time/update_s": timers["update"],
+                   "time/eval_env_s": eval_timers["env"],   # the greedy evaluation's env steps
                    **outcome_metrics("train", timers.get("outcomes", [])),
                    **outcome_metrics("eval", eval_timers.get("outcomes", [])),
                    **iteration_metrics(self.agent, self._before, self.memory, cfg.learn.memory)}

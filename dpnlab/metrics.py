@@ -63,12 +63,14 @@ def check_divergence(metrics: dict[str, float], limit: float) -> None:
 
 
 @torch.no_grad()
-def backup_error(agent, old: torch.nn.Module, data) -> float:
+def backup_error(agent, old: torch.nn.Module, data, out=None, old_next=None) -> float:
     """Eq. 18 for one target update: mean |V_θ(s) − (r + γ V_θ⁻(s'))| over ``data``, where
-    ``old`` is the sub-problem's θ⁻ and ``agent.net`` is θ at its end."""
+    ``old`` is the sub-problem's θ⁻ and ``agent.net`` is θ at its end. ``out``/``old_next``: θ's
+    outputs on the states and θ⁻'s on the next states, where the caller has them already."""
     d = agent.device
-    residual = targets.bellman_residual(agent.state_value(agent.outputs(data.obs)), data.rewards.to(d),
-                                        agent.state_value(agent.outputs(data.next_obs, old)),
+    out = agent.outputs(data.obs) if out is None else out
+    old_next = agent.outputs(data.next_obs, old) if old_next is None else old_next
+    residual = targets.bellman_residual(agent.state_value(out), data.rewards.to(d), agent.state_value(old_next),
                                         data.terminated.to(d), agent.learn.gamma)
     return float(residual.mean())
 

@@ -358,3 +358,34 @@ def test_checkpoint_restores_the_whole_run(tmp_path, algo, init):
         assert ra[k] == pytest.approx(rb[k], rel=1e-5, abs=1e-7), k
     for p, q in zip(a.agent.net.parameters(), b.agent.net.parameters()):
         torch.testing.assert_close(p, q, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("algo,reused_passes", [("dpn", 5), ("ddpn", 5), ("dqn_episode", 4)])
+def test_update_reuses_its_passes_over_D_with_the_same_numbers(algo, reused_passes, monkeypatch):
+    """UpdatePNetwork (N=2) passes over D with θ⁻ once for the signals and Eq. 18's backup
+    together, and θ's pass at a sub-problem's end serves as the next θ⁻'s: DPN 2N+1 passes
+    instead of 4N, DQN 2N instead of 3N. The numbers are exactly those of recomputing every
+    pass (same nets, same inputs, same chunks): weights, loss and backup errors bit for bit."""
+    from dpnlab import metrics
+    cfg = make_cfg(f"algo={algo}", "learn.batch_size=8", "learn.epochs=2", "learn.target_updates=2")
+    mem = random_memory(20, capacity=20)
+    A = agent_class(cfg.algo.family)
+    reused, fresh = A(cfg, SMALL_OBS, 6, CPU, cfg.total_steps), A(cfg, SMALL_OBS, 6, CPU, cfg.total_steps)
+    calls = {"n": 0}
+    outputs = dqn.Agent.outputs
+
+    def counted(self, obs, net=None):
+        calls["n"] += 1
+        return outputs(self, obs, net)
+    monkeypatch.setattr(dqn.Agent, "outputs", counted)
+    loss_reused = reused.update(mem, 2)
+    assert calls["n"] == reused_passes
+    signal = A.teaching_signal
+    monkeypatch.setattr(A, "teaching_signal", lambda self, batch, out=None, next_out=None: signal(self, batch))
+    backup = metrics.backup_error
+    monkeypatch.setattr(dqn, "backup_error", lambda agent, old, data, out=None, old_next=None: backup(agent, old, data))
+    loss_fresh = fresh.update(mem, 2)     # every signal and backup computes its own passes
+    assert loss_reused == loss_fresh and reused.backup_errors == fresh.backup_errors
+    for p, q in zip([*reused.net.parameters(), *reused.target.parameters()],
+                    [*fresh.net.parameters(), *fresh.target.parameters()]):
+        assert torch.equal(p, q)

@@ -40,9 +40,10 @@ class Agent(dqn.Agent):
         return int(self.rng.choice(self.n_actions, p=probs / probs.sum()))
 
     @torch.no_grad()
-    def teaching_signal(self, batch: Batch) -> torch.Tensor:
-        p_s = self.outputs(batch.obs, self.target)
-        p_next = self.outputs(batch.next_obs, self.target)
+    def teaching_signal(self, batch: Batch, out: torch.Tensor | None = None,
+                        next_out: torch.Tensor | None = None) -> torch.Tensor:
+        p_s = self.outputs(batch.obs, self.target) if out is None else out
+        p_next = self.outputs(batch.next_obs, self.target) if next_out is None else next_out
         d = self.device
         return targets.dpn_signal(p_s, batch.actions.to(d), batch.rewards.to(d), p_next,
                                   batch.terminated.to(d), self.eta, self.learn.gamma, self.algo.operator)

@@ -95,9 +95,13 @@ class Agent:
 
     # ----------------------------------------------------------------- learning
     @torch.no_grad()
-    def teaching_signal(self, batch: Batch) -> torch.Tensor:
-        """Eq. 4: y = r + γ·max_a' Q(s',a';θ⁻) (no bootstrap from terminal states)."""
-        q_next = self.outputs(batch.next_obs, self.target)
+    def teaching_signal(self, batch: Batch, out: torch.Tensor | None = None,
+                        next_out: torch.Tensor | None = None) -> torch.Tensor:
+        """Eq. 4: y = r + γ·max_a' Q(s',a';θ⁻) (no bootstrap from terminal states).
+
+        ``out``/``next_out``: θ⁻'s outputs on the batch's states / next states where the caller
+        has them already (:meth:`update`); computed here otherwise. DQN needs only the latter."""
+        q_next = self.outputs(batch.next_obs, self.target) if next_out is None else next_out
         return targets.dqn_signal(q_next, batch.rewards.to(self.device), batch.terminated.to(self.device),
                                   self.learn.gamma)
 
@@ -146,8 +150,13 @@ class Agent:
         """
         data = memory.all().to(self.device)    # D on the device for the whole update: one copy, not one per step
         losses: list[torch.Tensor] = []
+        out_s = None   # θ⁻'s outputs on D's states, when known: θ's at the end of the last sub-problem
         for _ in range(n_updates):
-            y_all = self.teaching_signal(data) if precompute else None
+            # θ⁻'s passes over D serve the signals and Eq. 18's backup alike (θ⁻ is fixed until the
+            # copy), and θ's pass at a sub-problem's end is the next θ⁻'s: 2 passes over D per target
+            # update instead of 4 (DPN), the same numbers (bench/bench_loop.py: update vs bare step)
+            out_next = self.outputs(data.next_obs, self.target)
+            y_all = self.teaching_signal(data, out_s, out_next) if precompute else None
             for _epoch in range(self.learn.epochs):
                 # the shuffle from the run's CPU generator (same draws on every device), moved once per epoch
                 perm = torch.randperm(len(data), generator=self.gen).to(self.device)
@@ -163,7 +172,8 @@ class Agent:
             sub_loss = float(torch.stack(losses[-len(epoch_losses):]).mean())  # one sync per sub-problem
             if not math.isfinite(sub_loss):
                 raise Diverged(f"non-finite loss ({sub_loss}) in UpdatePNetwork")
-            self.backup_errors.append(backup_error(self, self.target, data))
+            out_s = self.outputs(data.obs)
+            self.backup_errors.append(backup_error(self, self.target, data, out_s, out_next))
             self.sync_target()
         return float(torch.stack(losses).mean()) if losses else float("nan")
 
