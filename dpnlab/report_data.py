@@ -45,7 +45,8 @@ METRIC_KEYS = (TRAIN, EVAL, BELLMAN, DEMO, *OUTCOME_METRICS)   # what dpnlab.rep
 BELLMAN_ITERATIONS = 15                               # Fig. 7 and the summary's bellman_mean
 STATES = ("running", "failed", "killed", "diverged", "duplicate")   # counted in the summary
 # params that say where or how fast a run ran, not what it computed: never a group key
-NOT_CONFIG = ("seed", "seeds", "threads", "device", "resume", "note", "learn.stack", "task.experiment")
+NOT_CONFIG = ("seed", "seeds", "threads", "device", "resume", "note", "learn.stack", "learn.parallel_seeds",
+              "task.experiment")
 NOT_CONFIG_PREFIXES = ("tracking.", "report.", "demo.")
 
 

@@ -14,7 +14,7 @@ from dpnlab.config import Config, ConfigError, to_flat_params
 from dpnlab.loop import read_checkpoint
 
 # may change on resume; the rest is the checkpoint's
-RESUMABLE = {"resume", "iterations", "device", "threads", "learn.stack"}
+RESUMABLE = {"resume", "iterations", "device", "threads", "learn.stack", "learn.parallel_seeds"}
 
 
 def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tuple[Config, dict]:
@@ -53,5 +53,7 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
             setattr(old, key, getattr(cfg, key))
     if "learn.stack" in given:   # how the updates run, not what they compute (equal to float tolerance)
         old.learn.stack = cfg.learn.stack
+    if "learn.parallel_seeds" in given:   # how many seeds update at once: how, not what (like threads)
+        old.learn.parallel_seeds = cfg.learn.parallel_seeds
     old.resume = cfg.resume
     return old, state
