@@ -358,6 +358,31 @@ def test_the_stop_line_of_a_group_names_every_run(tmp_path):
     assert lines[0].startswith("dpnlab: interrupted (SIGTERM): MLflow runs ") and "resume=" in lines[0]
 
 
+def test_a_stop_during_side_by_side_updates_does_not_wait_for_them(tmp_path):
+    """threads=2: the two seeds update at once in dpnlab.group.SeedThreads (daemon threads). A
+    SIGTERM in the middle of a long update (U=3000: minutes) ends both runs KILLED within
+    seconds; the updates in flight are abandoned with the process, not awaited."""
+    from dpnlab.tracking import open_store
+    open_store(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")
+    proc = subprocess.Popen([*dpnlab_command(), "train", *SMOKE, "threads=2", "seeds=[0,1]", "iterations=2",
+                             "learn.epochs=3000", "hydra.run.dir=runs/g"], cwd=tmp_path, env=cli_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not (tmp_path / "runs" / "g" / "seed1" / "job.json").is_file():
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-2000:]
+        time.sleep(0.05)
+    time.sleep(8)                       # inside the first episode's update (3000 epochs of D)
+    assert proc.poll() is None
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert time.monotonic() - t0 < 30, err[-2000:]
+    assert proc.returncode == 143, err[-2000:]
+    runs = by_seed(tmp_path)
+    assert {r.info.status for r in runs.values()} == {"KILLED"}
+    assert "Traceback" not in err and "Fatal Python error" not in err, err[-2000:]
+
+
 # ------------------------------------------------------------------------------ 7. nothing left behind
 @pytest.mark.parametrize("args, needles", [
     (["learn.precision=bf16", "algo=random"], ["learn.precision", "bf16"]),
