@@ -10,9 +10,9 @@ own MLflow run and checkpoint — and advances them together, one iteration at a
   when the agents allow it (DQN/DPN families under Algorithm 1's schedules) and ``learn.stack``
   asks for it (``auto``: on CUDA and for bf16; on a CPU in fp32 seed by seed, which measured
   faster: :func:`dpnlab.precision.resolve_stack`), else seed by seed — on a CPU with two or
-  more threads given to the job, ``learn.parallel_seeds`` seeds at once, each in a thread of its
-  own with one torch thread (:class:`SeedThreads`; one thread per update does more work per core
-  than two: :func:`dpnlab.precision.resolve_parallel`).
+  more threads given to the job, ``learn.parallel_seeds`` seeds at once, each in a thread of
+  its own with one torch thread (:class:`dpnlab.seed_threads.SeedThreads`; one thread per update
+  does more work per core than two: :func:`dpnlab.precision.resolve_parallel`).
 
 Each seed sees exactly what it would see alone: the same episode seeds
 (:func:`dpnlab.envs.episode_seed` of its own seed), the same order of its RNG draws, the same
@@ -27,14 +27,10 @@ phase divided among the seeds that took part: they add up to the process's time.
 
 from __future__ import annotations
 
-import ctypes
 import functools
 import logging
-import queue
-import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -47,6 +43,7 @@ from dpnlab.memory import Batch, Memory
 from dpnlab.metrics import Diverged, episode_outcome
 from dpnlab.precision import resolve_parallel, resolve_stack
 from dpnlab.seed_envs import SeedEnvs, wants_processes
+from dpnlab.seed_threads import SeedThreads
 from dpnlab.stacked import StackedAgents, stackable
 
 log = logging.getLogger(__name__)
@@ -76,77 +73,6 @@ def new_timers() -> dict:
     """A seed's accumulators for one phase (training episodes, or the greedy evaluation):
     seconds, losses, unstable episodes, and each finished episode's outcome (its last step)."""
     return {"env": 0.0, "update": 0.0, "losses": [], "unstable": 0, "outcomes": []}
-
-
-class Cancelled(BaseException):
-    """Raised inside a :class:`SeedThreads` thread by :meth:`SeedThreads.close` to end its update."""
-
-
-class SeedThreads:
-    """``n`` threads, one torch thread each, that run the seeds' updates side by side.
-
-    torch releases the GIL inside its ops, so two updates on two threads use two cores. On a
-    stop (Ctrl-C/SIGTERM lands in the main thread, waiting on a result) the group is closed with
-    updates still running here: :meth:`close` raises :class:`Cancelled` in each busy thread (it
-    takes effect when the torch op in progress returns) and joins them, so the process never
-    exits with a thread inside torch (which aborts it: "terminate called without an active
-    exception"). The runs end at their last checkpoint, as a stop of a single run does."""
-
-    def __init__(self, n: int):
-        self.n = n
-        self._tasks: queue.SimpleQueue = queue.SimpleQueue()
-        self._busy: dict[int, bool] = {}
-        self._closed = False
-        self._lock = threading.Lock()   # a task starts, or the pool closes: never both unseen by the other
-        ready = threading.Barrier(n + 1)
-        self._threads = [threading.Thread(target=self._work, args=(ready,), name=f"dpnlab-seed-{k}", daemon=True)
-                         for k in range(n)]
-        for t in self._threads:
-            t.start()
-        ready.wait()   # every thread has its one torch thread before any work is handed out
-
-    def _work(self, ready: threading.Barrier) -> None:
-        torch.set_num_threads(1)   # this thread's own OpenMP setting; the main thread keeps its own
-        ready.wait()
-        me = threading.get_ident()
-        try:
-            while True:
-                task = self._tasks.get()
-                if task is None:
-                    return
-                fn, future = task
-                with self._lock:
-                    start = not self._closed and future.set_running_or_notify_cancel()
-                    self._busy[me] = start
-                if start:
-                    try:
-                        future.set_result(fn())
-                    except BaseException as err:   # delivered to the caller by Future.result()
-                        future.set_exception(err)
-                    finally:
-                        self._busy[me] = False
-        except Cancelled:   # landed between two tasks
-            return
-
-    def map(self, fns: Sequence[Callable[[], Any]]) -> list[Future]:
-        futures = []
-        for fn in fns:
-            future: Future = Future()
-            self._tasks.put((fn, future))
-            futures.append(future)
-        return futures
-
-    def close(self, timeout: float = 30.0) -> None:
-        """End the threads: idle ones at once, busy ones at their next return from torch."""
-        for _ in range(self.n):
-            self._tasks.put(None)
-        with self._lock:
-            self._closed = True      # tasks still queued are not started
-            for t in self._threads:
-                if t.is_alive() and self._busy.get(t.ident):
-                    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(t.ident), ctypes.py_object(Cancelled))
-        for t in self._threads:
-            t.join(timeout)
 
 
 class Group:

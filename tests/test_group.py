@@ -248,7 +248,7 @@ def test_cloth_group_steps_its_envs_in_worker_processes_and_equals_single_runs(t
 @pytest.mark.parametrize("algo,init", [("ddpn", "demo"), ("dqn_episode", "none")])
 def test_seeds_updated_side_by_side_equal_one_thread_single_runs(algo, init, tmp_path):
     """threads=2 on a CPU: learn.parallel_seeds=auto updates the two seeds at once, one torch
-    thread each (dpnlab.group.SeedThreads). Each seed computes exactly what a single run with
+    thread each (dpnlab.seed_threads.SeedThreads). Each seed computes exactly what a single run with
     threads=1 does — every metric, every weight — and the main thread keeps its two threads."""
     cfg = compose([*BASE, f"algo={algo}", f"init={init}", "seeds=[0,1]", "threads=2"])
     runs = [Run(seed_config(cfg, s), tmp_path) for s in cfg.seeds]

@@ -359,7 +359,7 @@ def test_the_stop_line_of_a_group_names_every_run(tmp_path):
 
 
 def test_a_stop_during_side_by_side_updates_does_not_wait_for_them(tmp_path):
-    """threads=2: the two seeds update at once in dpnlab.group.SeedThreads (daemon threads). A
+    """threads=2: the two seeds update at once in dpnlab.seed_threads.SeedThreads (daemon threads). A
     SIGTERM in the middle of a long update (U=3000: minutes) ends both runs KILLED within
     seconds; the updates in flight are abandoned with the process, not awaited."""
     from dpnlab.tracking import open_store
