@@ -154,7 +154,7 @@ class Agent:
         for _ in range(n_updates):
             # θ⁻'s passes over D serve the signals and Eq. 18's backup alike (θ⁻ is fixed until the
             # copy), and θ's pass at a sub-problem's end is the next θ⁻'s: 2 passes over D per target
-            # update instead of 4 (DPN), the same numbers (bench/bench_loop.py: update vs bare step)
+            # update instead of 4 (DPN), the same numbers (tests/test_agents.py)
             out_next = self.outputs(data.next_obs, self.target)
             y_all = self.teaching_signal(data, out_s, out_next) if precompute else None
             for _epoch in range(self.learn.epochs):

@@ -51,9 +51,8 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
     for key in ("iterations", "device", "threads"):
         if key in given:
             setattr(old, key, getattr(cfg, key))
-    if "learn.stack" in given:   # how the updates run, not what they compute (equal to float tolerance)
-        old.learn.stack = cfg.learn.stack
-    if "learn.parallel_seeds" in given:   # how many seeds update at once: how, not what (like threads)
-        old.learn.parallel_seeds = cfg.learn.parallel_seeds
+    for key in ("stack", "parallel_seeds"):   # how the updates run, not what they compute
+        if f"learn.{key}" in given:
+            setattr(old.learn, key, getattr(cfg.learn, key))
     old.resume = cfg.resume
     return old, state
