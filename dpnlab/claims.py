@@ -19,10 +19,13 @@ from dataclasses import dataclass
 
 import pandas as pd
 
+from dpnlab.report_data import without_u
+
 Line = tuple[str, str]                                 # (algo, init); "*" matches any
 DPNS: tuple[Line, ...] = (("ddpn", "none"), ("dpn", "none"))
 DQNS: tuple[Line, ...] = (("dueling_dqn", "none"), ("dqn", "none"))
 CONTEXT = ("experiment", "task", "n_dof", "variant")   # one budget of one experiment
+U_SCAN = ("task", "n_dof", "samples", "variant_but_u")  # the cells of a U scan, across experiments
 LARGE_ETA = 10.0                                       # "very large η" (the paper's grid ends at 20)
 ETA_RANGE = (0.01, 0.3)                                # "in a suitable range, i.e. [0.01, 0.3]"
 STATS = {"final_train": "train/avg_reward, final (at the common last iteration)",
@@ -44,6 +47,13 @@ RULES_TEXT = {
                  "mean train reward over iterations (learning speed): **increasing** when it rises at every step "
                  "to a larger η, **decreasing** when it falls at every step, **mixed** otherwise; **not "
                  "measured** with fewer than 2 such η.",
+    "by_u": "the `compare` rule at each U (epochs per target update) where A has lines at two U or more, "
+            "across experiments of one task, DOF, sample budget and otherwise equal config; B's lines at the "
+            "same U, and B's per-env-step lines (learn.epochs unused) at every U; of two rows of one line at "
+            "one U the one with more seeds. **<v> at every U** when every U with a decided verdict (above, "
+            "below, level, or mixed with the same relation for each pair of lines) has the same one, "
+            "**changes with U** otherwise, **too few seeds** with fewer than 2 decided U (the undecided U "
+            "are listed in the note).",
     "diverges": f"per algorithm, share of diverged runs at the largest η ≥ {LARGE_ETA:g} in the store against the "
                 "share at η ≤ 1: **diverged** when the large-η share is above 0 and above the η ≤ 1 share, **no "
                 f"divergence** otherwise; **not measured** without a run at η ≥ {LARGE_ETA:g}.",
@@ -83,6 +93,12 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("fig7_lower_bellman_same_schedule", "7", "… also against DQN/DDQN under DPN's schedule and loss (the "
           "_episode lines: only the target differs)", "reacher",
           DPNS, (("dueling_dqn_episode", "none"), ("dqn_episode", "none")), "bellman", "compare", "below"),
+    Claim("u_dpn_above_dqn", "5", "… at every U of a U scan (the budget effect on Fig. 5)", "reacher",
+          DPNS, DQNS, "final_train", "by_u", "above at every U", context=U_SCAN),
+    Claim("u_ddpn_ge_dpn", "5", "DDPN ≥ DPN, at every U of a U scan", "reacher",
+          (("ddpn", "none"),), (("dpn", "none"),), "final_train", "by_u", "above at every U", context=U_SCAN),
+    Claim("u_fig7_lower_bellman", "7", "a lower Bellman error than DQN/DDQN, at every U of a U scan", "reacher",
+          DPNS, DQNS, "bellman", "by_u", "below at every U", context=U_SCAN),
     Claim("demo_speeds_learning", "5, 9, 11", "demonstrations (init=demo) speed learning", "*",
           (("*", "demo"),), (("*", "none"),), "train_auc", "compare", "above", context=(*CONTEXT, "algo")),
     Claim("fig9_ddpn_above_ddqn", "9", "DDPN above DDQN on the handkerchief (with and without demos)", "handkerchief",
@@ -103,22 +119,28 @@ def _pick(rows: pd.DataFrame, lines: tuple[Line, ...] | None, exclude: pd.DataFr
     return rows[[any(_matches(r, ln) for ln in lines) for _, r in rows.iterrows()]]
 
 
-def label(r) -> str:
+def label(r, with_u: bool = False) -> str:
+    """A summary row's line name (``algo``, ``+demo``, ``η=`` off the paper's 1); with ``with_u``
+    its U too, unless the line learns per env step (no U)."""
     name = f"{r['algo']}+demo" if r["init"] == "demo" else str(r["algo"])
     eta = r.get("eta")
-    return name if eta is None or pd.isna(eta) or eta == 1.0 else f"{name} η={eta:g}"
+    name = name if eta is None or pd.isna(eta) or eta == 1.0 else f"{name} η={eta:g}"
+    u = r.get("epochs")
+    if with_u and not r.get("per_step") and u is not None and not pd.isna(u):
+        name = f"{name} U={u:g}"
+    return name
 
 
 def _num(v, fmt: str = "+.3f") -> str:
     return "n/a" if v is None or pd.isna(v) else format(float(v), fmt)
 
 
-def stat_text(r, stat: str) -> str:
+def stat_text(r, stat: str, with_u: bool = False) -> str:
     ci = "" if pd.isna(r.get(f"{stat}_ci_low")) else f" [{_num(r[f'{stat}_ci_low'])}, {_num(r[f'{stat}_ci_high'])}]"
-    return f"{label(r)} {_num(r.get(f'{stat}_mean'))}{ci}"
+    return f"{label(r, with_u)} {_num(r.get(f'{stat}_mean'))}{ci}"
 
 
-def beside_text(rows: pd.DataFrame, stat: str) -> str:
+def beside_text(rows: pd.DataFrame, stat: str, with_u: bool = False) -> str:
     out = []
     for _, r in rows.iterrows():
         parts = []
@@ -128,7 +150,7 @@ def beside_text(rows: pd.DataFrame, stat: str) -> str:
             name = {"final_train": "train", "final_eval": "eval",
                     "outcome_train": f"train {r.get('outcome', 'outcome')}", "success_train": "train success"}[s]
             parts.append(f"{name} {_num(r.get(f'{s}_mean'), '.3g')}")
-        out.append(f"{label(r)}: {', '.join(parts)}")
+        out.append(f"{label(r, with_u)}: {', '.join(parts)}")
     return "; ".join(out)
 
 
@@ -179,6 +201,55 @@ def rule_compare(rows: pd.DataFrame, claim: Claim) -> Result | None:
     note += [n for n in (_diverged_note(used),) if n]
     return Result(verdict, "; ".join(stat_text(r, claim.stat) for _, r in used.iterrows()),
                   beside_text(used, claim.stat), " | ".join(note), used)
+
+
+def _one_per_line(rows: pd.DataFrame) -> pd.DataFrame:
+    """Of several rows of one line (one config run in two experiments), the one with most seeds."""
+    return rows.sort_values("seeds", ascending=False, kind="stable").drop_duplicates(["algo", "init", "eta"])
+
+
+DECIDED = ("above", "below", "level", "mixed")
+
+
+def rule_by_u(rows: pd.DataFrame, claim: Claim) -> Result | None:
+    """:func:`rule_compare` at each U of a scan (see RULES_TEXT['by_u'])."""
+    if claim.eta is not None:
+        rows = rows[rows["eta"] == claim.eta]
+    a_all = _pick(rows, claim.a)
+    b_all = _pick(rows, claim.b, exclude=a_all)
+    us = sorted({float(u) for u in a_all["epochs"].dropna()}) if len(a_all) else []
+    if len(us) < 2 or not len(b_all):
+        return None
+    free_mask = b_all["per_step"].fillna(False).astype(bool) if "per_step" in b_all else pd.Series(False, b_all.index)
+    free = _one_per_line(b_all[free_mask])
+    cells, used = [], [free]
+    for u in us:
+        a = _one_per_line(a_all[a_all["epochs"] == u])
+        b_u = _one_per_line(b_all[~free_mask & (b_all["epochs"] == u)])
+        b = pd.concat([b_u, free])
+        if not len(a) or not len(b):
+            continue
+        pairs = tuple((label(ra), label(rb), relation(ra, rb, claim.stat)) for _, ra in a.iterrows()
+                      for _, rb in b.iterrows())
+        found = {rel for *_, rel in pairs}
+        cells.append((u, found.pop() if len(found) == 1 else "mixed", pairs, pd.concat([a, b_u])))
+        used += [a, b_u]
+    if len(cells) < 2:
+        return None
+    decided = [(v, pairs) for _, v, pairs, _ in cells if v in DECIDED]
+    if len(decided) < 2:
+        verdict = "too few seeds"
+    else:   # "the same" is the same relation for every pair of lines (a mixed U: the same mix)
+        verdict = f"{decided[0][0]} at every U" if len({p for _, p in decided}) == 1 else "changes with U"
+    mix = lambda v, pairs: v if v != "mixed" else "mixed: " + ", ".join(f"{x} {r} {y}" for x, y, r in pairs)
+    numbers = [f"U={u:g}: {mix(v, pairs)} ({'; '.join(stat_text(r, claim.stat, True) for _, r in g.iterrows())})"
+               for u, v, pairs, g in cells]
+    if len(free):
+        numbers.append(f"per env step, every U: {'; '.join(stat_text(r, claim.stat) for _, r in free.iterrows())}")
+    all_used = pd.concat(used)
+    note = [f"U={u:g} {v}, left out" for u, v, _, _ in cells if v not in DECIDED]
+    note += [n for n in (_diverged_note(all_used),) if n]
+    return Result(verdict, "; ".join(numbers), beside_text(all_used, claim.stat, True), " | ".join(note), all_used)
 
 
 def _steps(values: list[float]) -> str:
@@ -240,22 +311,26 @@ def rule_diverges(rows: pd.DataFrame, claim: Claim) -> Result | None:
 
 
 RULES: dict[str, Callable[[pd.DataFrame, Claim], Result | None]] = {
-    "compare": rule_compare, "dof_trend": rule_dof_trend, "eta_trend": rule_eta_trend, "diverges": rule_diverges}
+    "compare": rule_compare, "dof_trend": rule_dof_trend, "eta_trend": rule_eta_trend, "diverges": rule_diverges,
+    "by_u": rule_by_u}
 
 
 # ---------------------------------------------------------------------------------- evaluation
 def _budget(used: pd.DataFrame) -> str:
-    def vals(col: str, fmt=lambda v: f"{v:g}") -> str:
-        if col not in used:
+    def vals(col: str, fmt=lambda v: f"{v:g}", rows: pd.DataFrame = used) -> str:
+        if col not in rows:
             return "n/a"
-        found = sorted({float(v) for v in used[col].dropna()})
+        found = sorted({float(v) for v in rows[col].dropna()})
         return "/".join(fmt(v) for v in found) or "n/a"
-    return f"I={vals('iterations')}, U={vals('epochs')}, {vals('samples', lambda v: f'{v:.0f}')} samples"
+    u = used[~used["per_step"].fillna(False).astype(bool)] if "per_step" in used else used   # per step: no U
+    return (f"I={vals('iterations')}, U={vals('epochs', rows=u if len(u) else used)}, "
+            f"{vals('samples', lambda v: f'{v:.0f}')} samples")
 
 
 def _agrees(verdict: str, expect: str) -> str:
     opposite = {"above": "below", "below": "above", "grows": "shrinks", "increasing": "decreasing",
-                "diverged": "no divergence"}
+                "diverged": "no divergence", "above at every U": "below at every U",
+                "below at every U": "above at every U"}
     if verdict == expect:
         return "yes"
     return "no" if opposite.get(expect) == verdict else "undecided"
@@ -264,6 +339,8 @@ def _agrees(verdict: str, expect: str) -> str:
 def evaluate(summary: pd.DataFrame, claims: tuple[Claim, ...] = CLAIMS) -> pd.DataFrame:
     """One row per (claim, context) that fits, or one "not measured" row per claim none fits."""
     out = []
+    if "variant" in summary.columns:
+        summary = summary.assign(variant_but_u=summary["variant"].map(without_u))
     for claim in claims:
         rows = summary if claim.task == "*" else summary[summary["task"] == claim.task]
         keys = [k for k in claim.context if k in rows.columns]
@@ -292,7 +369,8 @@ def _row(claim: Claim, res: Result, ctx: dict, used: pd.DataFrame | None) -> dic
             "task": ctx.get("task", claim.task), "n_dof": "" if n_dof is None or pd.isna(n_dof) else int(n_dof),
             "variant": ctx.get("variant", "") or "",
             "budget": _budget(used) if len(used) else "—",
-            "seeds": ", ".join(f"{label(r)} {int(r['seeds'])}" for _, r in used.iterrows()) if len(used) else "—",
+            "seeds": ", ".join(f"{label(r, claim.rule == 'by_u')} {int(r['seeds'])}" for _, r in used.iterrows())
+            if len(used) else "—",
             "numbers": res.numbers, "beside": res.beside, "verdict": res.verdict,
             "agrees": "—" if res.verdict == "not measured" else _agrees(res.verdict, claim.expect),
             "note": res.note}

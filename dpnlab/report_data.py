@@ -116,6 +116,25 @@ def seed_curve(metrics: pd.DataFrame, key: str, run_ids, by_iteration: bool = Fa
     return pd.DataFrame(rows, columns=["iteration", "step", "mean", "lo", "hi", "n", "full"])
 
 
+def bellman_means(metrics: pd.DataFrame, run_ids) -> pd.Series:
+    """Each run's mean Bellman error over iterations 1..15 (Fig. 7's window; run_id -> value)."""
+    be = history(metrics, BELLMAN, run_ids)
+    return be[be["iteration"] <= BELLMAN_ITERATIONS].groupby("run_id")["value"].mean()
+
+
+def per_step(g: pd.DataFrame) -> bool:
+    """Whether every run of ``g`` learned on the per-env-step schedule (classic DQN,
+    ``learn.update_every=step``), which never reads ``learn.epochs``: such a line is one
+    baseline for every U of a U scan, whatever U its runs logged."""
+    col = "params.learn.update_every"
+    return col in g.columns and len(g) > 0 and bool((g[col].astype(str) == "step").all())
+
+
+def without_u(variant) -> str:
+    """A group's ``variant`` less its U (``learn.epochs=…``): what the cells of a U scan share."""
+    return ", ".join(p for p in str(variant or "").split(", ") if p and not p.startswith("learn.epochs="))
+
+
 def run_auc(metrics: pd.DataFrame, key: str, run_ids, at: float | None = None) -> pd.Series:
     """Each run's mean of ``key`` over iterations 1..``at`` (default: the common last one): the
     area under its learning curve per iteration, a measure of learning speed."""
@@ -231,7 +250,8 @@ def _param_value(g: pd.DataFrame, key: str) -> float:
 def summarize(runs: pd.DataFrame, metrics: pd.DataFrame, threshold: float | None = None,
               keys: list[str] | None = None) -> pd.DataFrame:
     """One row per group (``keys``, default :data:`GROUP`) over its finished seeds: the budget
-    (``iterations`` = the common last iteration, ``samples`` at it, ``epochs`` = U), final
+    (``iterations`` = the common last iteration, ``samples`` at it, ``epochs`` = U, ``per_step``:
+    U unused), final
     rewards (mean, ddof=1 std, interval), the mean train reward over iterations (``train_auc``),
     the mean Bellman error over iterations 1..15, the task's outcome measure and success
     (NaN where not logged), samples to ``threshold``, and run counts."""
@@ -250,14 +270,14 @@ def summarize(runs: pd.DataFrame, metrics: pd.DataFrame, threshold: float | None
         at_end = h[h["iteration"] == row["iterations"]]
         row["samples"] = float(at_end["step"].mean()) if len(at_end) else math.nan
         row["epochs"] = _param_value(g, "learn.epochs")
+        row["per_step"] = per_step(g)
         for name, metric in (("train", TRAIN), ("eval", EVAL)):
             final = final_values(metrics, metric, done)
             row[f"final_{name}_mean"] = float(final.mean()) if len(final) else math.nan
             row[f"final_{name}_std"] = float(final.std(ddof=1)) if len(final) > 1 else math.nan
             row[f"final_{name}_ci_low"], row[f"final_{name}_ci_high"] = interval(final.to_numpy())
         _stat(row, "train_auc", run_auc(metrics, TRAIN, done))
-        be = history(metrics, BELLMAN, done)
-        _stat(row, "bellman", be[be["iteration"] <= BELLMAN_ITERATIONS].groupby("run_id")["value"].mean())
+        _stat(row, "bellman", bellman_means(metrics, done))
         outcome = TASK_OUTCOME.get(str(row.get("task")), "")
         row["outcome"] = outcome or "n/a"
         for name, k in (("outcome", outcome), ("success", "success")):

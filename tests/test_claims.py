@@ -19,7 +19,7 @@ from mlflow.tracking import MlflowClient
 
 from dpnlab import claims
 from dpnlab.commands import claims as claims_cmd
-from dpnlab.report_data import GROUP, summarize
+from dpnlab.report_data import GROUP, prepare, summarize
 
 STEPS = (150, 300, 450)
 
@@ -31,7 +31,8 @@ def _frames(groups: list[dict]) -> tuple[pd.DataFrame, pd.DataFrame]:
     for g in groups:
         base = {"task": g.get("task", "reacher"), "n_dof": g.get("n_dof", 5.0), "algo": g["algo"],
                 "init": g.get("init", "none"), "eta": g.get("eta", 1.0), "experiment": g.get("experiment", "fig5_cpu"),
-                "note": None, "params.learn.epochs": "3", "params.iterations": "3"}
+                "note": None, "params.learn.epochs": g.get("epochs", "3"), "params.iterations": "3",
+                "params.learn.update_every": "step" if g["algo"] in ("dqn", "dueling_dqn") else "episode"}
         for s, final in enumerate(g.get("finals", [])):
             rid, k = f"r{k}", k + 1
             runs.append(base | {"run_id": rid, "seed": float(s), "state": "finished"})
@@ -141,6 +142,54 @@ def test_dof_trend_bellman_demo_and_cloth_claims():
     assert (shirt["verdict"], shirt["experiment"]) == ("above", "fig11_tshirt_cpu")
     assert shirt["seeds"] == "ddpn+demo 3, random 3"
     assert "train fold_stage n/a" in shirt["beside"]
+
+
+def test_u_scan_one_verdict_per_u_across_experiments():
+    """A U scan split over three experiments (U=3 in fig5_cpu, 10 in fig5_uscan, 80 in fig5_u80):
+    the by_u claims compare the lines at each U, the per-env-step DQNs (which never read U) at
+    every U, and say whether the verdict changes with U; the per-experiment claims keep judging
+    each budget alone."""
+    cells = [("fig5_cpu", "3", LOW, HIGH), ("fig5_uscan", "10", HIGH, LOW), ("fig5_u80", "80", HIGH, LOW)]
+    groups = []
+    for exp, u, ddpn, dpn in cells:
+        groups += [{"algo": "ddpn", "experiment": exp, "epochs": u, "finals": ddpn, "bellman": [0.1, 0.1, 0.1]},
+                   {"algo": "dpn", "experiment": exp, "epochs": u, "finals": dpn, "bellman": [0.2, 0.2, 0.2]}]
+    for exp, u in (("fig5_cpu", "3"), ("fig5_u80", "80")):   # the same DQN runs, logged at two U
+        groups.append({"algo": "dqn", "experiment": exp, "epochs": u, "finals": [-0.55, -0.56, -0.54],
+                       "bellman": [1.0, 1.0, 1.0]})
+    runs, metrics = _frames(groups)
+    runs, _ = prepare(runs, dedupe_keys=["experiment", *GROUP, "seed"])
+    t = claims.evaluate(summarize(runs, metrics, keys=["experiment", *GROUP]))
+    ge = _one(t, "u_ddpn_ge_dpn")
+    assert (ge["verdict"], ge["agrees"]) == ("changes with U", "undecided")
+    assert ge["numbers"].startswith("U=3: below (ddpn U=3 -0.800 [")
+    assert "U=10: above (ddpn U=10 -0.300 [" in ge["numbers"] and "U=80: above (" in ge["numbers"]
+    assert ge["experiment"] == "fig5_cpu, fig5_u80, fig5_uscan"
+    assert ge["budget"] == "I=3, U=3/10/80, 450 samples"
+    assert ge["seeds"] == "ddpn U=3 3, dpn U=3 3, ddpn U=10 3, dpn U=10 3, ddpn U=80 3, dpn U=80 3"
+    be = _one(t, "u_fig7_lower_bellman")   # the DQN baseline serves U=10 too, once per U
+    assert (be["verdict"], be["agrees"]) == ("below at every U", "yes")
+    assert "U=10: below (ddpn U=10 +0.100 [" in be["numbers"]
+    assert be["numbers"].endswith("per env step, every U: dqn +1.000 [+1.000, +1.000]")
+    fig5 = _one(t, "u_dpn_above_dqn")      # U=3: ddpn below and dpn above the DQN → mixed there
+    assert fig5["verdict"] == "changes with U"
+    assert fig5["numbers"].startswith("U=3: mixed: ddpn below dqn, dpn above dqn (ddpn U=3 -0.800 [")
+    assert "U=10: mixed: ddpn above dqn, dpn below dqn (" in fig5["numbers"]
+    per_exp = t[t["claim"] == "fig5_ddpn_ge_dpn"].set_index("experiment")["verdict"].to_dict()
+    assert per_exp == {"fig5_cpu": "below", "fig5_uscan": "above", "fig5_u80": "above"}
+    # one U with one seed: left out, said so; one decided U is no scan verdict
+    few = [g | {"finals": g["finals"][:1], "bellman": g["bellman"][:1]} if g["epochs"] == "10" else g for g in groups]
+    runs, metrics = _frames(few)
+    runs, _ = prepare(runs, dedupe_keys=["experiment", *GROUP, "seed"])
+    t = claims.evaluate(summarize(runs, metrics, keys=["experiment", *GROUP]))
+    be = _one(t, "u_fig7_lower_bellman")
+    assert (be["verdict"], be["note"]) == ("below at every U", "U=10 too few seeds, left out")
+    one = [g for g in groups if g["epochs"] != "80"]
+    runs, metrics = _frames([g | {"finals": g["finals"][:1], "bellman": g["bellman"][:1]} if g["epochs"] == "10" else g
+                             for g in one])
+    runs, _ = prepare(runs, dedupe_keys=["experiment", *GROUP, "seed"])
+    t = claims.evaluate(summarize(runs, metrics, keys=["experiment", *GROUP]))
+    assert _one(t, "u_fig7_lower_bellman")["verdict"] == "too few seeds"
 
 
 # ---------------------------------------------------------------------------------- the command

@@ -1,15 +1,25 @@
 # @package _global_
 # The budget effect on Fig. 5 and Fig. 7 (issue 16): U = 3, 10, 30, 80 epochs per target update
 # at Table 1's other values (2400 samples, 5 DOF, init none), DDPN and DPN, 2 seeds. Shows
-# whether "DDPN >= DPN" and the Fig. 7 verdict (bellman_error) change with U; the fig5_cpu
-# results were measured at U=3.   dpnlab sweep experiment=fig5_uscan
-# Wall time on 2 CPU cores, two one-thread jobs (not run in full yet; estimated from
-# bench/bench_update.py, the update cost grows with U): per seed DDPN ≈ 3, 10, 29, 77 min and
-# DPN ≈ 2.5, 8, 23, 61 min at U = 3, 10, 30, 80: ≈ 3.5 h for the sweep.
+# whether "DDPN >= DPN" and the Fig. 7 verdict (bellman_error) change with U.
+#   dpnlab sweep experiment=fig5_uscan          (runs U = 30 and 10)
+#   dpnlab report report.experiment=fig5_cpu,fig5_uscan,fig5_u80_5dof \
+#     report.filter="params.\`init.name\` = 'none'"
+#   dpnlab claims        (claims u_ddpn_ge_dpn, u_fig7_lower_bellman: one verdict per U)
+# This preset sweeps only U = 30 and 10: the scan's other two cells are runs of other presets
+# with exactly this config (checked key by key with dpnlab.config.compose): U = 3 is fig5_cpu's
+# ddpn/dpn init=none (seeds 0, 1), U = 80 is fig5_u80_5dof's ddpn/dpn, and the per-step DQNs
+# of both (learn.epochs is unused by their schedule) are the Fig. 7 baseline at every U. A
+# current-code rerun of fig5_cpu's DDPN seed 0 (iterations 1-2) gave its stored metrics bit
+# for bit (2026-12-15, d2e6086 against 9902ed1). Running U = 3 and 80 again here would add
+# ≈ 2.5 h on 2 cores for the same numbers (add them to the sweep below to do it anyway).
+# Wall time on 2 CPU cores, two one-thread jobs (not run yet; estimated from
+# bench/bench_update.py): per seed DDPN ≈ 10, 29 min and DPN ≈ 8, 23 min at U = 10, 30:
+# ≈ 75 min for the sweep (the U = 30 jobs first, the longest first).
 defaults:
   - override /task: reacher
   - override /hydra/launcher: joblib
-note: "fig5_uscan: U = 3, 10, 30, 80 at Table 1's other values, 5 DOF, init none, DDPN/DPN, 2 seeds"
+note: "fig5_uscan: U = 30, 10 at Table 1's other values, 5 DOF, init none, DDPN/DPN, 2 seeds (U = 3: fig5_cpu, U = 80: fig5_u80_5dof)"
 threads: 1
 task:
   n_dof: 5
@@ -21,5 +31,5 @@ hydra:
     n_jobs: 2
   sweeper:
     params:
+      learn.epochs: 30,10
       algo: ddpn,dpn
-      learn.epochs: 80,30,10,3
