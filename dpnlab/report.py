@@ -4,7 +4,7 @@ MLflow's UI shows runs one by one; what it cannot do is aggregate seeds with int
 estimates. This command selects runs (``report.experiment``, ``report.sweep``,
 ``report.filter``, ANDed), loads them once into two DataFrames (:func:`load`), and hands only
 those to :mod:`dpnlab.report_figures`, so aggregation and drawing are testable without a
-store. Output: ``curves.png``, ``eta.png``, ``bellman.png``, ``summary.csv``, ``summary.md``
+store. Output: ``curves.png``, ``eta.png``, ``bellman.png``, ``epochs.png``, ``summary.csv``, ``summary.md``
 in ``report.out`` (default ``runs/reports/<timestamp>/``), also logged as artifacts of a run
 of its own in the experiment ``reports``. Bad arguments, a missing store or an empty
 selection are one line on stderr, exit code 2, and nothing written.

@@ -25,14 +25,17 @@ from dpnlab.report_data import (  # noqa: F401  (re-exported: the report's publi
     STATES,
     TASK_OUTCOME,
     TRAIN,
+    bellman_means,
     final_values,
     finished,
     groups,
     history,
     interval,
+    per_step,
     seed_curve,
     summarize,
     with_iterations,
+    without_u,
 )
 
 PANEL = ["task", "n_dof"]                             # one panel per task / DOF
@@ -267,4 +270,63 @@ def draw_bellman(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
     return fig
 
 
-FIGURES = {"curves.png": draw_curves, "eta.png": draw_eta, "bellman.png": draw_bellman}
+def _level(ax, values: pd.Series, label: str) -> None:
+    """A line that does not depend on the x axis: its mean across the axes, its interval a band."""
+    lo, hi = interval(values.to_numpy())
+    line = ax.axhline(float(values.mean()), label=label, **_style(label))
+    if not math.isnan(lo):
+        ax.axhspan(lo, hi, alpha=0.12, color=line.get_color())
+
+
+def draw_epochs(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
+    """``epochs.png``, the U scan (issue 16): the final train reward (top, Fig. 5's statistic) and
+    the mean Bellman error over iterations 1-15 (bottom, Fig. 7's) against U, the epochs per
+    target update (log axis), one line per algorithm × init × η × the rest of the variant, mean
+    and 95 % interval over finished seeds at each U. A line learning per env step (classic DQN:
+    U unused) is one level across the axis, its seeds counted once whatever U its runs logged.
+    Panels where no line has runs at two U or more are left out."""
+    title = "the U scan: final train reward and Bellman error against U (epochs per target update)"
+    metrics = with_iterations(metrics)
+    runs = finished(runs[~runs["algo"].isin(REFERENCE_ALGOS)])
+    u_col = runs["params.learn.epochs"] if "params.learn.epochs" in runs else pd.Series(np.nan, index=runs.index)
+    variant = runs["variant"] if "variant" in runs else pd.Series("", index=runs.index)
+    runs = runs.assign(u=pd.to_numeric(u_col, errors="coerce"), scan=variant.map(without_u))
+    key = ["algo", "init", "eta", "scan"]
+    scanned = [p for p in _panels(runs) if any(not per_step(g) and g["u"].nunique() > 1
+                                               for _, g in groups(_in_panel(runs, p), key))]
+    if not scanned:
+        return _empty(title, runs, "no line has finished runs at two U or more")
+    stats = ((f"final {TRAIN}", lambda ids: final_values(metrics, TRAIN, ids)),
+             (f"{BELLMAN}, mean of iterations 1-{BELLMAN_ITERATIONS}", lambda ids: bellman_means(metrics, ids)))
+    fig, axes = _figure(title, runs, len(stats), len(scanned))
+    for col, panel in enumerate(scanned):
+        for (algo, init, eta, scan), g in groups(_in_panel(runs, panel), key):
+            label = line_label(algo, init, scan) + ("" if eta == 1.0 else f" η={eta:g}")
+            for row, (_, values_of) in enumerate(stats):
+                ax = axes[row, col]
+                if per_step(g):   # the same runs may be logged at several U (one per preset): one seed once
+                    values = values_of(g.drop_duplicates("seed", keep="last")["run_id"])
+                    if len(values):
+                        _level(ax, values, f"{label}, per env step: no U (n={len(values)})")
+                    continue
+                pts = [(u, v.mean(), *interval(v.to_numpy()), len(v))
+                       for u, gu in g.groupby("u") for v in [values_of(gu["run_id"])] if len(v)]
+                if pts:
+                    us, means, lo, hi, n = map(np.array, zip(*pts))
+                    seeds = "/".join(str(k) for k in n)
+                    (line,) = ax.plot(us, means, marker="o", label=f"{label} (n={seeds})", **_style(label))
+                    ax.fill_between(us, lo, hi, alpha=0.2, color=line.get_color())
+        for row, (what, _) in enumerate(stats):
+            ax = axes[row, col]
+            ax.set_xscale("log")
+            ticks = sorted(runs.loc[~runs["u"].isna(), "u"].unique())
+            ax.set_xticks(ticks, [f"{u:g}" for u in ticks])
+            ax.set_title(panel_title(panel), fontsize=10)
+            ax.set_xlabel("U (epochs per target update)")
+            ax.set_ylabel(what)
+            if ax.get_lines():
+                ax.legend(fontsize=7)
+    return fig
+
+
+FIGURES = {"curves.png": draw_curves, "eta.png": draw_eta, "bellman.png": draw_bellman, "epochs.png": draw_epochs}

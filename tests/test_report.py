@@ -20,7 +20,7 @@ from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
 from dpnlab import report
-from dpnlab.report_figures import draw_bellman, draw_curves, draw_eta, summarize
+from dpnlab.report_figures import draw_bellman, draw_curves, draw_epochs, draw_eta, summarize
 
 STEPS = [150, 300, 450]
 NOTE = "CPU size: U=10 instead of 80, 3 seeds"
@@ -160,7 +160,7 @@ def test_intervals_bracket_the_mean(written):
 
 def test_files_markdown_and_report_run(written, store):
     out = written["out"]
-    for name in ("curves.png", "eta.png", "bellman.png", "summary.csv", "summary.md"):
+    for name in ("curves.png", "eta.png", "bellman.png", "epochs.png", "summary.csv", "summary.md"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     md = (out / "summary.md").read_text()
     assert "| task" in md and "final_train_mean" in md and NOTE in md
@@ -171,7 +171,7 @@ def test_files_markdown_and_report_run(written, store):
     assert runs[0].data.params["report.experiment"] == "synth"
     assert runs[0].data.params["report.threshold"] == "-0.65"
     logged = {f.path for f in client.list_artifacts(runs[0].info.run_id)}
-    assert logged == {"curves.png", "eta.png", "bellman.png", "summary.csv", "summary.md"}
+    assert logged == {"curves.png", "eta.png", "bellman.png", "epochs.png", "summary.csv", "summary.md"}
 
 
 @pytest.fixture(scope="module")
@@ -334,6 +334,42 @@ def test_groups_split_on_every_param_that_differs_and_say_so():
                       "dqn [iterations=16, learn.epochs=3] (n=1)"]
     same, none = prepare(runs[runs["run_id"].isin(["a", "b"])])
     assert set(same["variant"]) == {""} and none == []
+
+
+def test_u_scan_figure_points_per_u_and_the_per_step_dqn_one_level():
+    """epochs.png: a line per algorithm with a point per U (mean over seeds of the final train
+    reward, and of the Bellman error over iterations 1-15); the per-step DQN, logged at two U by
+    two presets with the same seeds, is one level of its 2 seeds, not a line of 4 runs."""
+    from dpnlab.report_data import prepare
+    rows, hist = [], {}
+    for u, ddpn, dpn in (("3", (-0.8, -0.6), (-0.7, -0.7)), ("30", (-0.4, -0.2), (-0.5, -0.3))):
+        for algo, finals in (("ddpn", ddpn), ("dpn", dpn)):
+            for seed, final in enumerate(finals):
+                rid = f"{algo}{u}s{seed}"
+                rows.append({"run_id": rid, "algo": algo, "seed": float(seed), "params.learn.epochs": u,
+                             "params.learn.update_every": "episode"})
+                hist[rid] = {"train/avg_reward": [(150, -1.0), (300, final)], "bellman_error": [(150, 0.5), (300, 0.1)]}
+    for u in ("3", "80"):
+        for seed, final in enumerate((-0.9, -0.5)):
+            rid = f"dqn{u}s{seed}"
+            rows.append({"run_id": rid, "algo": "dqn", "seed": float(seed), "params.learn.epochs": u,
+                         "params.learn.update_every": "step"})
+            hist[rid] = {"train/avg_reward": [(150, -1.0), (300, final)], "bellman_error": [(150, 2.0), (300, 1.0)]}
+    runs, metrics = _frames(rows, hist)
+    prepared, _ = prepare(runs)
+    fig = draw_epochs(prepared, metrics)
+    top, bottom = fig.get_axes()[:2]
+    lines = {ln.get_label(): ln for ln in top.get_lines()}
+    assert set(lines) == {"ddpn (n=2/2)", "dpn (n=2/2)", "dqn, per env step: no U (n=2)"}
+    assert list(lines["ddpn (n=2/2)"].get_xdata()) == [3.0, 30.0]
+    assert list(lines["ddpn (n=2/2)"].get_ydata()) == pytest.approx([-0.7, -0.3])
+    assert list(lines["dqn, per env step: no U (n=2)"].get_ydata()) == pytest.approx([-0.7, -0.7])
+    assert top.get_xscale() == "log" and [t.get_text() for t in top.get_xticklabels()] == ["3", "30", "80"]
+    be = {ln.get_label(): ln for ln in bottom.get_lines()}
+    assert list(be["dpn (n=2/2)"].get_ydata()) == pytest.approx([0.3, 0.3])           # mean of iterations 1-2
+    assert list(be["dqn, per env step: no U (n=2)"].get_ydata()) == pytest.approx([1.5, 1.5])
+    one_u = draw_epochs(*_frames(rows[:2], {r["run_id"]: hist[r["run_id"]] for r in rows[:2]}))
+    assert "two U" in one_u.get_axes()[0].texts[0].get_text()
 
 
 def test_two_finished_runs_of_one_seed_count_once_latest_kept():
