@@ -263,7 +263,7 @@ def test_readme_table_rows_and_the_readme_holds_the_committed_output():
     """claims_readme.md: one row per verdict, the claim's text, the runs, the verdict in bold; the
     README's claims table is the committed docs/results/claims/claims_readme.md verbatim."""
     table = _verdicts([{"algo": "ddpn", "finals": HIGH}, {"algo": "dqn", "finals": LOW}])
-    text = claims.readme_table(table)
+    text = claims_cmd.readme_table(table)
     lines = text.splitlines()
     assert len(lines) == 2 + len(table)
     row = next(ln for ln in lines if "`fig5_dpn_above_dqn`" in ln)
