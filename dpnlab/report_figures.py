@@ -285,7 +285,7 @@ def draw_epochs(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
     and 95 % interval over finished seeds at each U. A line learning per env step (classic DQN:
     U unused) is one level across the axis, its seeds counted once whatever U its runs logged.
     Panels where no line has runs at two U or more are left out."""
-    title = "the U scan: final train reward and Bellman error against U (epochs per target update)"
+    title = "the U scan: final train reward and Bellman error against U"
     metrics = with_iterations(metrics)
     runs = finished(runs[~runs["algo"].isin(REFERENCE_ALGOS)])
     u_col = runs["params.learn.epochs"] if "params.learn.epochs" in runs else pd.Series(np.nan, index=runs.index)
