@@ -122,6 +122,7 @@ class Config:
     iterations: int = 16
     device: str = "auto"
     threads: int = 2
+    flush_denormal: bool = True   # FTZ/DAZ on the CPU (dpnlab.precision.cpu_float_mode)
     resume: Optional[str] = None
     note: Optional[str] = None   # free text logged as a param: what a preset scales down (shown on report figures)
     learn: LearnConfig = field(default_factory=LearnConfig)

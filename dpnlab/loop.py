@@ -28,7 +28,7 @@ from dpnlab.envs import episode_seed, make_env, resolve_device  # noqa: F401  (r
 from dpnlab.group import Group
 from dpnlab.memory import Memory
 from dpnlab.metrics import Diverged, check_divergence, iteration_metrics, outcome_metrics
-from dpnlab.precision import resolve_precision, resolve_stack
+from dpnlab.precision import cpu_float_mode, resolve_precision, resolve_stack
 from dpnlab.stacked import stackable
 
 log = logging.getLogger(__name__)
@@ -75,6 +75,7 @@ class Run:
     def __init__(self, cfg: Config, root: Path):
         self.cfg, self.root = cfg, root
         torch.set_num_threads(cfg.threads)
+        cpu_float_mode(cfg.flush_denormal)   # before the first parallel op: OpenMP's threads inherit it
         self.device = resolve_device(cfg.device)
         self.env = make_env(cfg)
         obs_shape = tuple(self.env.observation_space.shape)

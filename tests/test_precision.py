@@ -112,3 +112,36 @@ def test_stack_resolution(name, device, prec, expected):
 def test_stack_off_with_bf16_is_a_config_error():
     with pytest.raises(ConfigError, match="^learn.stack: off leaves no stacked pass"):
         precision.resolve_stack("off", CPU, "bf16")
+
+
+# ---------------------------------------------------------------------------------- flush_denormal
+_FLUSH_PROBE = r"""
+import sys, threading, torch
+from dpnlab.config import compose
+from dpnlab.loop import Run
+from pathlib import Path
+cfg = compose(["experiment=smoke", "threads=2", f"flush_denormal={sys.argv[1]}", "tracking.uri=sqlite:///x.db"])
+run = Run(cfg, Path("r"))
+x = torch.full((1 << 22,), 1e-39)       # 4 M denormals: every OpenMP thread computes a share of x * 1
+out = {"main": int((x * 1.0).count_nonzero())}
+def seed_thread():                       # a seed thread (dpnlab.seed_threads) is started after the Run
+    torch.set_num_threads(1)
+    out["thread"] = int((x * 1.0).count_nonzero())
+t = threading.Thread(target=seed_thread); t.start(); t.join()
+print(out["main"], out["thread"], torch.get_num_threads())
+"""
+
+
+@pytest.mark.parametrize("flush, nonzero", [("true", 0), ("false", 1 << 22)])
+def test_a_run_flushes_denormals_on_every_thread_it_computes_on(tmp_path, flush, nonzero):
+    """FTZ/DAZ is a per-thread CPU flag: the Run sets it before torch starts OpenMP's pool, so
+    the pool's threads and the seed threads started later inherit it (x * 1 on 4 M denormals
+    gives 0 everywhere); ``flush_denormal=false`` leaves IEEE arithmetic as it is. In a
+    subprocess: the flag would outlive the test in pytest's threads."""
+    import subprocess
+    import sys
+    p = subprocess.run([sys.executable, "-c", _FLUSH_PROBE, flush], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=120, env={**__import__("os").environ, "OMP_NUM_THREADS": "2"})
+    assert p.returncode == 0, p.stderr[-2000:]
+    main, thread, threads = map(int, p.stdout.split()[-3:])
+    assert (main, thread, threads) == (nonzero, nonzero, 2)

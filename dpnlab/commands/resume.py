@@ -14,7 +14,7 @@ from dpnlab.config import Config, ConfigError, to_flat_params
 from dpnlab.loop import read_checkpoint
 
 # may change on resume; the rest is the checkpoint's
-RESUMABLE = {"resume", "iterations", "device", "threads", "learn.stack", "learn.parallel_seeds"}
+RESUMABLE = {"resume", "iterations", "device", "threads", "flush_denormal", "learn.stack", "learn.parallel_seeds"}
 
 
 def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tuple[Config, dict]:
@@ -48,7 +48,7 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
     if not old.tracking.uri:   # a checkpoint from before the URI was recorded: the job's own file has it
         old.tracking.uri = runs.job_uri(state) or old.tracking.uri
     given = {item.split("=", 1)[0] for item in explicit}
-    for key in ("iterations", "device", "threads"):
+    for key in ("iterations", "device", "threads", "flush_denormal"):   # (a checkpoint without the key: true)
         if key in given:
             setattr(old, key, getattr(cfg, key))
     for key in ("stack", "parallel_seeds"):   # how the updates run, not what they compute
