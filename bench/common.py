@@ -39,9 +39,13 @@ SPEED_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "avx512_fp16", "amx_bf16
 
 
 def setup(threads: int, seed: int = 0) -> None:
-    """torch threads (intra- and inter-op) and the global seeds, before any work."""
+    """torch threads (intra- and inter-op), denormals flushed as a run flushes them (``flush_denormal``'s
+    default, or ``BENCH_FLUSH_DENORMAL=0``) and the global seeds, before any work."""
     import torch
+
+    from dpnlab.precision import cpu_float_mode
     torch.set_num_threads(threads)
+    cpu_float_mode(os.environ.get("BENCH_FLUSH_DENORMAL", "1") != "0")
     try:
         torch.set_num_interop_threads(1)
     except RuntimeError:   # already set (torch allows it once, before any parallel work)
@@ -116,6 +120,7 @@ def machine_info(threads: int | None) -> dict[str, Any]:
     return {**cpu_info(), "torch": torch.__version__, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "threads": threads, "python": platform.python_version(), "argv": sys.argv[1:],
             "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+            "flush_denormal": os.environ.get("BENCH_FLUSH_DENORMAL", "1") != "0",
             "load_start": load()}
 
 
