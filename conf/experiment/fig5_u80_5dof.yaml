@@ -2,9 +2,11 @@
 # Paper Fig. 5 at Table 1 as printed, restricted to 5 DOF and init none (issue 16): DPN,
 # Dueling DPN, DQN and Dueling DQN (per env step, Nature DQN), 2 seeds (paper: 5).
 #   dpnlab sweep experiment=fig5_u80_5dof
-# Wall time on 2 CPU cores, two one-thread jobs (not run in full yet; from bench/bench_update.py
-# and bench/bench_loop.py): DDPN ≈ 75-80 min a seed, DPN ≈ 60 min, the DQNs a few minutes:
-# ≈ 2.5-3 h for the sweep (the DDPN job is the long pole: 2 seeds one after another).
+# Wall time on 2 CPU cores, measured (2026-12-15, one job per algo and seed, two at a time, one
+# thread each): the DQNs 5-7 min per 2-seed group; DDPN iterations 1-3 96/300/500 s, then 550-780 s
+# per full iteration (12,000 gradient steps) without flush_denormal (slowing as Adam's moments
+# went denormal) and 272-292 s with it (default since 0dea62f): ≈ 75 min a DDPN seed with two
+# at once, DPN less; ≈ 2.5 h for the sweep on 2 cores.
 defaults:
   - override /task: reacher
   - override /hydra/launcher: joblib
