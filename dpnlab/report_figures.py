@@ -321,6 +321,7 @@ def draw_epochs(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
             ax.set_xscale("log")
             ticks = sorted(runs.loc[~runs["u"].isna(), "u"].unique())
             ax.set_xticks(ticks, [f"{u:g}" for u in ticks])
+            ax.minorticks_off()   # the log axis' own minor labels (4×10^0 …) would overlap the U ticks
             ax.set_title(panel_title(panel), fontsize=10)
             ax.set_xlabel("U (epochs per target update)")
             ax.set_ylabel(what)
