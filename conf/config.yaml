@@ -18,7 +18,7 @@ iterations: 16        # I
 device: auto          # auto | cpu | cuda | cuda:N | mps
 threads: 2            # torch intra-op threads (use 1 per job when jobs run in parallel)
 flush_denormal: true  # denormal floats (< 1.2e-38) flushed to zero on the CPU: Adam's moments of dead units
-                      # decay into them and x86 is ~50x slower there (README Performance); false: IEEE as is
+                      # decay into them and x86 is many times slower there (README Performance); false: IEEE as is
 resume: null          # a run dir or an MLflow run id (see README: reliability)
 note: null            # free text logged with the run (the *_cpu presets say what they scale down)
 

@@ -33,10 +33,11 @@ def cpu_float_mode(flush_denormal: bool) -> None:
 
     Why: in a long run the Adam moments of dead units (ReLU units that never fire: zero
     gradient) decay geometrically into the denormal range (< 1.2e-38), where x86 arithmetic
-    is ~50× slower. At iteration 9 of a Table-1 DDPN run 3.2 M of the 13 M floats of its
-    checkpoint were denormal (1.0 M of the 1.6 M first moments of one 3136×512 layer); one fused Adam
-    step on that state took 132 ms, 2.3 ms flushed (1 thread), and the run's iterations had
-    slowed from 575 to 781 s. A flushed value is below an ulp of anything it is added to.
+    is many times slower. At iteration 9 of a Table-1 DDPN run 3.2 M of the 13 M floats of its
+    checkpoint were denormal (1.0 M of the 1.6 M first moments of one 3136×512 layer); one fused
+    Adam step on that state took 67-77 ms, 4.8 ms flushed (1 thread, bench/bench_denormal.py),
+    and the run's iterations had slowed from 575 to 781 s (272 s flushed). A flushed value is
+    below an ulp of anything it is added to.
     """
     torch.set_flush_denormal(bool(flush_denormal))
 
