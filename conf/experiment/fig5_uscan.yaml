@@ -15,7 +15,7 @@
 # ≈ 2.5 h on 2 cores for the same numbers (add them to the sweep below to do it anyway).
 # Wall time on 2 CPU cores, two one-thread jobs (not run yet; estimated from
 # bench/bench_update.py): per seed DDPN ≈ 10, 29 min and DPN ≈ 8, 23 min at U = 10, 30:
-# ≈ 75 min for the sweep (the U = 30 jobs first, the longest first).
+# ≈ 75 min for the sweep; with flush_denormal (default since 0dea62f) likely less.
 defaults:
   - override /task: reacher
   - override /hydra/launcher: joblib
@@ -31,5 +31,5 @@ hydra:
     n_jobs: 2
   sweeper:
     params:
-      learn.epochs: 30,10
       algo: ddpn,dpn
+      learn.epochs: 30,10
