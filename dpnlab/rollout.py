@@ -53,6 +53,7 @@ from dpnlab.gradcam import (  # noqa: F401  (import_gradcam: the tests reach it 
     last_conv,
     overlay,
 )
+from dpnlab.precision import cpu_float_mode
 from dpnlab.tracking import Tracker, default_uri, sqlite_path
 
 # the keys (key=value) each command takes
@@ -150,6 +151,7 @@ def build_agent(cfg: Config, state: dict):
     import torch
 
     torch.set_num_threads(cfg.threads)
+    cpu_float_mode(cfg.flush_denormal)   # the arithmetic the run trained and evaluated with
     env = make_env(cfg)
     try:
         obs_shape, n_actions = tuple(env.observation_space.shape), int(env.action_space.n)
