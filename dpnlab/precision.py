@@ -36,8 +36,8 @@ def cpu_float_mode(flush_denormal: bool) -> None:
     is many times slower. At iteration 9 of a Table-1 DDPN run 3.2 M of the 13 M floats of its
     checkpoint were denormal (1.0 M of the 1.6 M first moments of one 3136×512 layer); one fused
     Adam step on that state took 67-77 ms, 4.8 ms flushed (1 thread, bench/bench_denormal.py),
-    and the run's iterations had slowed from 575 to 781 s (272 s flushed). A flushed value is
-    below an ulp of anything it is added to.
+    and the run's iterations had slowed from 575 to 781 s (272 s flushed). Only values below
+    1.2e-38 change (to 0); beside weights, gradients and Adam's eps (1e-8) they are far below an ulp.
     """
     torch.set_flush_denormal(bool(flush_denormal))
 
