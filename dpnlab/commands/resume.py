@@ -48,11 +48,8 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
     if not old.tracking.uri:   # a checkpoint from before the URI was recorded: the job's own file has it
         old.tracking.uri = runs.job_uri(state) or old.tracking.uri
     given = {item.split("=", 1)[0] for item in explicit}
-    for key in ("iterations", "device", "threads", "flush_denormal"):   # (a checkpoint without the key: true)
-        if key in given:
-            setattr(old, key, getattr(cfg, key))
-    for key in ("stack", "parallel_seeds"):   # how the updates run, not what they compute
-        if f"learn.{key}" in given:
-            setattr(old.learn, key, getattr(cfg.learn, key))
+    for key in sorted((RESUMABLE - {"resume"}) & given):   # a checkpoint without a newer key has its default
+        group, _, name = key.rpartition(".")
+        setattr(getattr(old, group) if group else old, name, getattr(getattr(cfg, group) if group else cfg, name))
     old.resume = cfg.resume
     return old, state
