@@ -604,3 +604,20 @@ def test_sigterm_to_one_joblib_worker_ends_its_job_killed_and_the_sweep_goes_on(
     assert runs[0].info.status == "KILLED" and runs[0].data.tags["killed_by"] == "SIGTERM"
     assert runs[1].info.status == "FINISHED"
     assert json.loads((lock.parent / "summary.json").read_text())["status"] == "killed"
+
+
+def test_resume_takes_the_resumable_keys_given_and_the_checkpoints_own_for_the_rest(tmp_path, monkeypatch, one_thread):
+    """resume=: the keys of RESUMABLE given on the command line win (threads, flush_denormal, the
+    learn.* how-keys, iterations); one not given keeps the checkpoint's value."""
+    from dpnlab.commands.group_job import train_group
+    from dpnlab.commands.resume import resolve_resume
+    from dpnlab.config import compose
+    monkeypatch.chdir(tmp_path)
+    train_group(_group_cfg("threads=1"), out_dir=tmp_path / "g")
+    given = ["threads=2", "flush_denormal=false", "learn.parallel_seeds=1", "iterations=5"]
+    cfg = compose([*SMOKE, "device=cpu", f"resume={tmp_path / 'g' / 'seed0'}", *given])
+    old, _ = resolve_resume(cfg, given)
+    assert (old.threads, old.flush_denormal, old.learn.parallel_seeds, old.iterations) == (2, False, "1", 5)
+    assert old.learn.stack == compose([*SMOKE]).learn.stack and old.seed == 0
+    kept, _ = resolve_resume(compose([*SMOKE, "device=cpu", f"resume={tmp_path / 'g' / 'seed0'}"]), [])
+    assert (kept.threads, kept.flush_denormal) == (1, True)
