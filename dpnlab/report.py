@@ -4,9 +4,11 @@ MLflow's UI shows runs one by one; what it cannot do is aggregate seeds with int
 estimates. This command selects runs (``report.experiment``, ``report.sweep``,
 ``report.filter``, ANDed), loads them once into two DataFrames (:func:`load`), and hands only
 those to :mod:`dpnlab.report_figures`, so aggregation and drawing are testable without a
-store. Output: ``curves.png``, ``eta.png``, ``bellman.png``, ``epochs.png``, ``summary.csv``, ``summary.md``
-in ``report.out`` (default ``runs/reports/<timestamp>/``), also logged as artifacts of a run
-of its own in the experiment ``reports``. Bad arguments, a missing store or an empty
+store. Output: ``curves.png``, ``eta.png``, ``bellman.png``, ``epochs.png``, ``summary.csv``,
+``summary.md``, and the runs they were drawn from (``runs.csv``, ``metrics.csv.gz``:
+:mod:`dpnlab.archive`, which ``dpnlab import`` loads into another store) in ``report.out``
+(default ``runs/reports/<timestamp>/``), also logged as artifacts of a run of its own in the
+experiment ``reports``. Bad arguments, a missing store or an empty
 selection are one line on stderr, exit code 2, and nothing written.
 """
 
@@ -19,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from dpnlab import console, report_data
+from dpnlab import archive, console, report_data
 from dpnlab.config import ConfigError, ReportConfig, key_values
 from dpnlab.report_data import METRIC_KEYS, summarize
 from dpnlab.report_figures import FIGURES, notes
@@ -213,6 +215,9 @@ def load(client, runs: list) -> tuple[pd.DataFrame, pd.DataFrame]:
     table = pd.DataFrame(rows)
     for col in ("n_dof", "eta", "seed"):
         table[col] = pd.to_numeric(table[col], errors="coerce")
+    # one order whatever the store's run ids (MLflow breaks start-time ties by id): the same runs
+    # imported into another store (dpnlab import) give the same sums, to the last bit
+    table = table.sort_values(["experiment", "start_time", "run_name"], kind="stable").reset_index(drop=True)
     metrics = pd.DataFrame(hist, columns=["run_id", "key", "step", "value", "timestamp"])
     metrics = metrics.sort_values(["run_id", "key", "step", "timestamp"], kind="stable").reset_index(drop=True)
     return table, metrics
@@ -375,6 +380,7 @@ def main(argv: list[str]) -> int:
     summary = summarize(runs, metrics, opts.report.threshold)
     out = _out_dir(opts.report)
     write(out, runs, metrics, summary, opts, warnings)
+    archive.write(out, client, runs)
     run_id = log_report(opts, out, len(runs))
     _print_summary(summary)
     console.console.print(f"report: {out}\nMLflow run {run_id} in experiment '{REPORTS}' at {opts.uri}")

@@ -171,7 +171,8 @@ def test_files_markdown_and_report_run(written, store):
     assert runs[0].data.params["report.experiment"] == "synth"
     assert runs[0].data.params["report.threshold"] == "-0.65"
     logged = {f.path for f in client.list_artifacts(runs[0].info.run_id)}
-    assert logged == {"curves.png", "eta.png", "bellman.png", "epochs.png", "summary.csv", "summary.md"}
+    assert logged == {"curves.png", "eta.png", "bellman.png", "epochs.png", "summary.csv", "summary.md",
+                      "runs.csv", "metrics.csv.gz"}
 
 
 @pytest.fixture(scope="module")
