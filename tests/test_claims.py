@@ -19,6 +19,7 @@ from mlflow.tracking import MlflowClient
 
 from dpnlab import claims
 from dpnlab.commands import claims as claims_cmd
+from dpnlab.commands import import_runs
 from dpnlab.report_data import GROUP, prepare, summarize
 
 STEPS = (150, 300, 450)
@@ -233,6 +234,12 @@ def test_command_one_row_per_claim_and_experiment(store, tmp_path, monkeypatch, 
     assert len(verdicts) == 1 and "| above " in verdicts[0] and "| yes " in verdicts[0]
     err = capsys.readouterr().err
     assert "learn.epochs (3, 80)" in err                         # the budgets kept apart, said so
+    # the runs behind the verdicts are in the folder: imported into an empty store, the same claims
+    assert import_runs.main([str(out), f"tracking.uri=sqlite:///{tmp_path / 'again.db'}"]) == 0
+    again = tmp_path / "again"
+    assert claims_cmd.main([f"tracking.uri=sqlite:///{tmp_path / 'again.db'}", f"report.out={again}"]) == 0
+    assert (again / "claims.csv").read_text() == (out / "claims.csv").read_text()
+    assert (again / "claims_readme.md").read_text() == (out / "claims_readme.md").read_text()
 
 
 @pytest.mark.parametrize("args", [["report.bogus=1"], ["report.experiment=nope"]])

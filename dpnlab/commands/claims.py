@@ -4,8 +4,10 @@ Takes the arguments of ``dpnlab report`` (``report.experiment``, ``report.sweep`
 ``report.filter``, ``report.by``, ``report.out``, ``tracking.uri``; no selection = every run of
 the store), summarises the runs per experiment and group (:func:`dpnlab.report_data.summarize`),
 applies the rules of :mod:`dpnlab.claims` and writes ``claims.md`` and ``claims.csv`` into
-``report.out`` (default ``runs/claims/<timestamp>/``), and ``claims_readme.md``, the README's
-table. The rules are data and pure functions (:mod:`dpnlab.claims`); the files' text is here.
+``report.out`` (default ``runs/claims/<timestamp>/``), ``claims_readme.md``, the README's
+table, and the runs used (``runs.csv``, ``metrics.csv.gz``: :mod:`dpnlab.archive`), so that
+``dpnlab import`` of that folder into an empty store gives the same verdicts anywhere. The
+rules are data and pure functions (:mod:`dpnlab.claims`); the files' text is here.
 Bad input: one line, exit 2, nothing written.
 """
 
@@ -17,7 +19,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from dpnlab import claims, console, report
+from dpnlab import archive, claims, console, report
 from dpnlab.config import ConfigError
 from dpnlab.report_data import GROUP, summarize
 from dpnlab.tracking import runs_root
@@ -76,7 +78,7 @@ def main(argv: list[str]) -> int:
         opts = report.parse_args(argv)
         if opts.report.out:
             report.check_out(Path(opts.report.out))
-        _, runs, metrics, warnings = report.collect(opts, dedupe_keys=["experiment", "task", "n_dof", "algo",
+        client, runs, metrics, warnings = report.collect(opts, dedupe_keys=["experiment", "task", "n_dof", "algo",
                                                                        "init", "eta", "variant", "seed"])
     except ConfigError as err:
         print(f"dpnlab: error: {err}", file=sys.stderr)
@@ -93,6 +95,7 @@ def main(argv: list[str]) -> int:
     (out / "claims.md").write_text(text)
     table.to_csv(out / "claims.csv", index=False)
     (out / "claims_readme.md").write_text(readme_table(table))
+    archive.write(out, client, runs)     # the runs behind the verdicts: `dpnlab import` them to recompute
     rows = table.to_dict("records")
     console.console.print(console.table(f"claims ({len(rows)} rows)", rows,
                                         ["claim", "experiment", "n_dof", "budget", "verdict", "agrees"]))
