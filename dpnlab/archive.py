@@ -105,11 +105,12 @@ def _ms(text: str) -> int | None:
 
 
 def _present(client: MlflowClient, exp_id: str) -> set[str]:
-    """Ids this experiment already holds: its runs' own and those they were imported from."""
+    """Ids this experiment already holds (active runs: a deleted one may be imported again): its
+    runs' own and those they were imported from."""
     from mlflow.entities import ViewType
     have, token = set(), None
     while True:
-        page = client.search_runs([exp_id], "", run_view_type=ViewType.ALL, max_results=1000, page_token=token)
+        page = client.search_runs([exp_id], "", run_view_type=ViewType.ACTIVE_ONLY, max_results=1000, page_token=token)
         for r in page:
             have |= {r.info.run_id, r.data.tags.get(SOURCE_TAG, r.info.run_id)}
         token = page.token
