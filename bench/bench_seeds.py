@@ -15,7 +15,7 @@ start to the last iteration's end in the store) and of the whole process, and th
 one seed. Issue 16's target on this 2-core machine: 4 seeds ≤ 2.5× one seed.
 
 Run: ``python bench/bench_seeds.py [--task reacher] [--seeds 4] [--iterations 4] [--epochs 4]
-[--threads 2] [--rounds 1]`` → runs/bench/seeds_<task>.json
+[--threads 2] [--rounds 1] [--no-serial] [--out NAME]`` → runs/bench/seeds_<task>.json
 """
 
 from __future__ import annotations
@@ -54,6 +54,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=1, help="rounds of the three variants (alternating order)")
     ap.add_argument("--quick", action="store_true", help="tiny setting: checks the script works")
+    ap.add_argument("--no-serial", action="store_true",
+                    help="leave out the seed-after-seed variant (the slowest): one seed vs side by side only")
+    ap.add_argument("--out", default=None, help="name of the JSON (default seeds_<task>)")
     args = ap.parse_args()
     if args.quick:
         args.seeds, args.iterations, args.epochs = 2, 1, 1
@@ -61,6 +64,8 @@ def main() -> None:
     print(describe(machine), flush=True)
     print(f"{args.task} DDPN, {args.iterations} iterations at U={args.epochs}, threads={args.threads}", flush=True)
     variants = [(1, "1"), (args.seeds, "1"), (args.seeds, "auto")]
+    if args.no_serial:
+        variants.remove((args.seeds, "1"))
     rows: list[dict[str, Any]] = []
     for r in range(args.rounds):
         for seeds, parallel in (variants if r % 2 == 0 else variants[::-1]):
@@ -81,7 +86,7 @@ def main() -> None:
         s["ratio_process"] = s["process_wall_s"] / one["process_wall_s"]
         print(f"S={s['seeds']} parallel_seeds={s['parallel_seeds']}: {s['ratio_iterations']:.2f}x one seed's "
               f"iterations ({s['ratio_process']:.2f}x its process)", flush=True)
-    write(f"seeds_{args.task}{'_quick' if args.quick else ''}",
+    write(args.out or f"seeds_{args.task}{'_quick' if args.quick else ''}",
           {"machine": machine, "task": args.task, "iterations": args.iterations, "epochs": args.epochs,
            "rows": rows, "summary": summary, "target": "S=4 <= 2.5x one seed (issue 16, 2 cores)"})
 
