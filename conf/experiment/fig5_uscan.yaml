@@ -13,6 +13,11 @@
 # current-code rerun of fig5_cpu's DDPN seed 0 (iterations 1-2) gave its stored metrics bit
 # for bit (2026-12-15, d2e6086 against 9902ed1). Running U = 3 and 80 again here would add
 # ≈ 2.5 h on 2 cores for the same numbers (add them to the sweep below to do it anyway).
+# The store holding fig5_cpu's runs and session 4's U = 80 DDPN was lost with its machine
+# (2026-12-17; reports now carry their runs: runs.csv, `dpnlab import`): for U = 3 rerun
+#   dpnlab sweep experiment=fig5_cpu init=none algo=ddpn,dpn
+# and for U = 80 `dpnlab sweep experiment=fig5_u80_5dof algo=ddpn` (DPN, DQN, Dueling DQN:
+# docs/results/fig5_u80_5dof/runs.csv, imported with `dpnlab import`).
 # Wall time on 2 CPU cores, two one-thread jobs (not run yet; estimated from
 # bench/bench_update.py): per seed DDPN ≈ 10, 29 min and DPN ≈ 8, 23 min at U = 10, 30:
 # ≈ 75 min for the sweep; with flush_denormal (default since 0dea62f) likely less.
