@@ -78,8 +78,8 @@ def main(argv: list[str]) -> int:
         opts = report.parse_args(argv)
         if opts.report.out:
             report.check_out(Path(opts.report.out))
-        client, runs, metrics, warnings = report.collect(opts, dedupe_keys=["experiment", "task", "n_dof", "algo",
-                                                                       "init", "eta", "variant", "seed"])
+        client, runs, metrics, warnings = report.collect(
+            opts, dedupe_keys=["experiment", "task", "n_dof", "algo", "init", "eta", "variant", "seed"])
     except ConfigError as err:
         print(f"dpnlab: error: {err}", file=sys.stderr)
         return 2
