@@ -6,7 +6,10 @@
 # thread each): the DQNs 5-7 min per 2-seed group; DDPN iterations 1-3 96/300/500 s, then 550-780 s
 # per full iteration (12,000 gradient steps) without flush_denormal (slowing as Adam's moments
 # went denormal) and 272-292 s with it (default since 0dea62f): ≈ 75 min a DDPN seed with two
-# at once, DPN less; ≈ 2.5 h for the sweep on 2 cores.
+# at once, DPN less; ≈ 2.5 h for the sweep on 2 cores. Measured again on 2026-12-17 on a slower
+# machine of this kind (Xeon @ 2.00 GHz, no AMX: ≈ 2.5x per step): DQN 7 min, Dueling DQN 9 min
+# (2-seed groups), DPN seed 0 124.5 min (flush from the start, a second run beside it), DPN
+# seed 1 diverged in iteration 12 after 96 min; there a DDPN seed is ≈ 2.5-3 h.
 defaults:
   - override /task: reacher
   - override /hydra/launcher: joblib
