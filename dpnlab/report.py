@@ -215,8 +215,8 @@ def load(client, runs: list) -> tuple[pd.DataFrame, pd.DataFrame]:
     table = pd.DataFrame(rows)
     for col in ("n_dof", "eta", "seed"):
         table[col] = pd.to_numeric(table[col], errors="coerce")
-    # one order whatever the store's run ids (MLflow breaks start-time ties by id): the same runs
-    # imported into another store (dpnlab import) give the same sums, to the last bit
+    # one row order whatever the store's run ids (MLflow breaks start-time ties by id), so the
+    # same runs imported into another store (dpnlab import) list and group alike
     table = table.sort_values(["experiment", "start_time", "run_name"], kind="stable").reset_index(drop=True)
     metrics = pd.DataFrame(hist, columns=["run_id", "key", "step", "value", "timestamp"])
     metrics = metrics.sort_values(["run_id", "key", "step", "timestamp"], kind="stable").reset_index(drop=True)

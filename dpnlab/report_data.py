@@ -53,7 +53,7 @@ NOT_CONFIG_PREFIXES = ("tracking.", "report.", "demo.")
 # ---------------------------------------------------------------------------------- statistics
 def interval(values, seed: int = 0) -> tuple[float, float]:
     """95 % percentile-bootstrap interval of the mean; NaN with fewer than two values."""
-    values = np.asarray(values, dtype=float)
+    values = np.sort(np.asarray(values, dtype=float))   # the seeds' order (MLflow's random run ids) never matters
     values = values[np.isfinite(values)]
     if len(values) < 2:
         return math.nan, math.nan

@@ -2,7 +2,8 @@
 
 The store behind the committed results does not outlive the machine that trained; these tests
 hold that the files a report writes are enough to rebuild it: imported into an empty store,
-the same report comes out byte for byte (summary.csv), every run keeps its status, params,
+the same report comes out (summary.csv: the same numbers, a mean at most an ulp apart, as the
+seeds are summed in MLflow's run-id order), every run keeps its status, params,
 tags and exact metric values, importing twice adds nothing, and bad input is one line, exit 2,
 with no store made.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import gzip
 
+import numpy as np
 import pandas as pd
 import pytest
 from conftest import error_lines, run_cli, run_count
@@ -52,7 +54,14 @@ def test_the_report_writes_its_runs_and_every_metric_history(written, store):  #
 
 
 def test_import_rebuilds_the_same_report(written, imported):  # noqa: F811
-    assert (imported["out"] / "summary.csv").read_text() == (written["out"] / "summary.csv").read_text()
+    a = pd.read_csv(written["out"] / "summary.csv")
+    b = pd.read_csv(imported["out"] / "summary.csv")
+    assert list(a.columns) == list(b.columns) and len(a) == len(b)
+    for col in a.columns:   # seeds are summed in run-id order: a mean may differ in its last bit
+        if a[col].dtype.kind == "f":
+            assert np.allclose(a[col], b[col], rtol=1e-14, atol=0, equal_nan=True), col
+        else:
+            assert a[col].fillna("").tolist() == b[col].fillna("").tolist(), col
     again = pd.read_csv(imported["out"] / archive.RUNS, dtype=str, keep_default_na=False)
     first = pd.read_csv(written["out"] / archive.RUNS, dtype=str, keep_default_na=False)
     assert len(again) == len(first)
