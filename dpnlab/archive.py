@@ -24,6 +24,7 @@ logs) and the parent-run link (``mlflow.parentRunId``; the ``sweep_id`` tag that
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -51,12 +52,13 @@ def run_table(runs: pd.DataFrame) -> pd.DataFrame:
     return runs[cols].sort_values("run_id", kind="stable").reset_index(drop=True)
 
 
-def histories(client: MlflowClient, run_ids) -> pd.DataFrame:
-    """Every metric history of the runs, one row per logged value."""
+def histories(client: MlflowClient, keys: dict[str, Iterable[str]]) -> pd.DataFrame:
+    """The histories of ``keys`` (run id -> metric keys), one row per logged value, sorted by
+    run, key, step and time (the report's metrics table and the archive's file alike)."""
     import pandas as pd
     rows = []
-    for run_id in run_ids:
-        for key in sorted(client.get_run(run_id).data.metrics):
+    for run_id, run_keys in keys.items():
+        for key in sorted(run_keys):
             rows += [(run_id, key, m.step, m.value, m.timestamp) for m in client.get_metric_history(run_id, key)]
     table = pd.DataFrame(rows, columns=list(METRIC_COLUMNS))
     return table.sort_values(["run_id", "key", "step", "timestamp"], kind="stable").reset_index(drop=True)
@@ -66,7 +68,8 @@ def write(out: Path, client: MlflowClient, runs: pd.DataFrame) -> list[Path]:
     """``runs.csv`` and ``metrics.csv.gz`` of the report's runs into ``out``."""
     table = run_table(runs)
     table.to_csv(out / RUNS, index=False)
-    histories(client, table["run_id"]).to_csv(out / METRICS, index=False, compression=_GZIP)
+    every = {run_id: client.get_run(run_id).data.metrics.keys() for run_id in table["run_id"]}
+    histories(client, every).to_csv(out / METRICS, index=False, compression=_GZIP)
     return [out / RUNS, out / METRICS]
 
 

@@ -194,7 +194,7 @@ def load(client, runs: list) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(runs × group keys, state, params, tags) and the long table of metric histories."""
     import pandas as pd
     exp_names = {e.experiment_id: e.name for e in client.search_experiments()}
-    rows, hist = [], []
+    rows = []
     for r in runs:
         row = {"run_id": r.info.run_id, "experiment": exp_names.get(r.info.experiment_id, r.info.experiment_id),
                "run_name": r.info.run_name, "mlflow_status": r.info.status, "state": _state(r),
@@ -208,18 +208,13 @@ def load(client, runs: list) -> tuple[pd.DataFrame, pd.DataFrame]:
         row |= {f"tags.{k}": v for k, v in r.data.tags.items() if not k.startswith("mlflow.")}
         row["note"] = next((row[k] for k in NOTE_KEYS if row.get(k) not in (None, "", "None")), None)
         rows.append(row)
-        for key in METRIC_KEYS:
-            if key in r.data.metrics:
-                hist += [(r.info.run_id, key, m.step, m.value, m.timestamp)
-                         for m in client.get_metric_history(r.info.run_id, key)]
     table = pd.DataFrame(rows)
     for col in ("n_dof", "eta", "seed"):
         table[col] = pd.to_numeric(table[col], errors="coerce")
     # one row order whatever the store's run ids (MLflow breaks start-time ties by id), so the
     # same runs imported into another store (dpnlab import) list and group alike
     table = table.sort_values(["experiment", "start_time", "run_name"], kind="stable").reset_index(drop=True)
-    metrics = pd.DataFrame(hist, columns=["run_id", "key", "step", "value", "timestamp"])
-    metrics = metrics.sort_values(["run_id", "key", "step", "timestamp"], kind="stable").reset_index(drop=True)
+    metrics = archive.histories(client, {r.info.run_id: [k for k in METRIC_KEYS if k in r.data.metrics] for r in runs})
     return table, metrics
 
 
