@@ -97,6 +97,8 @@ class Run:
         """``learn.precision`` for this run: bf16 needs the stacked update (dpnlab.stacked.stackable)."""
         wanted = self.cfg.learn.precision
         if stackable(self.agent, self.cfg):
+            if wanted == "bf16":   # a contradiction between the keys is reported before the hardware is asked
+                resolve_stack(self.cfg.learn.stack, self.device, "bf16")
             precision = resolve_precision(wanted, self.device)
             resolve_stack(self.cfg.learn.stack, self.device, precision)   # a contradiction fails here, before any run
             return precision

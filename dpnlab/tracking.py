@@ -12,6 +12,7 @@ import contextlib
 import logging
 import os
 import random
+import shutil
 import subprocess
 import time
 from collections.abc import Callable, Iterator
@@ -126,13 +127,109 @@ def resolve_uri(uri: str | None) -> str:
 def open_store(uri: str) -> MlflowClient:
     """A client of ``uri``. A sqlite store is created (schema, migrations) under
     :func:`store_lock`: every dpnlab process that may create the store (training, ``dpnlab ui``)
-    takes the same lock, so two never migrate one fresh file at once."""
+    takes the same lock, so two never migrate one fresh file at once. A fresh file starts as a
+    copy of :func:`schema_template` (MLflow then adds its Default experiment as it always does)."""
     db = sqlite_path(uri)
     if db is None:
         return MlflowClient(tracking_uri=uri)
     db.parent.mkdir(parents=True, exist_ok=True)
     with store_call(), store_lock(db):   # MlflowClient builds the store (schema, migrations) here
+        if not db.exists() or db.stat().st_size == 0:
+            _start_from_template(db)
         return _retry(lambda: MlflowClient(tracking_uri=uri), "open store")
+
+
+# ------------------------------------------------------------------ a fresh store in 0.1 s
+# MLflow creates a sqlite store by running its ~60 alembic migrations one by one: 5-12 s on a
+# 2-core CPU, for every new working directory (every test, every fresh clone's first run). The
+# schema depends only on the MLflow version, so it is built once per version, kept in the user's
+# cache and copied. Where the cache cannot be used (unwritable, DPNLAB_CACHE_DIR=off) MLflow
+# migrates the file itself, as before.
+CACHE_ENV = "DPNLAB_CACHE_DIR"
+
+
+def cache_dir() -> Path | None:
+    """``$DPNLAB_CACHE_DIR``, else ``$XDG_CACHE_HOME/dpnlab`` or ``~/.cache/dpnlab``; None for ``off``."""
+    chosen = os.environ.get(CACHE_ENV)
+    if chosen is not None:
+        return None if chosen.strip().lower() in ("", "off") else Path(chosen).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dpnlab"
+
+
+def schema_template() -> Path | None:
+    """An empty, fully migrated MLflow sqlite store for this MLflow version, without the Default
+    experiment (whose artifact location MLflow derives from the working directory at creation).
+    Built once, under its own lock, and written by rename: a template is never half-written."""
+    import sqlite3
+
+    import mlflow
+    root = cache_dir()
+    if root is None:
+        return None
+    template = root / f"mlflow-{mlflow.__version__}-schema.db"
+    if _is_schema(template):
+        return template
+    root.mkdir(parents=True, exist_ok=True)
+    with store_lock(template):
+        if _is_schema(template):
+            return template
+        template.unlink(missing_ok=True)    # not a store (damaged by hand, a foreign file): rebuilt
+        build = root / f".build-{os.getpid()}"
+        for stale in (build / "store.db", build / "schema.db"):
+            stale.unlink(missing_ok=True)
+        build.mkdir(exist_ok=True)
+        try:
+            MlflowClient(tracking_uri=f"sqlite:///{build / 'store.db'}")   # the migrations, once
+            src, dst = sqlite3.connect(build / "store.db"), sqlite3.connect(build / "schema.db")
+            try:
+                src.backup(dst)      # a consistent copy, whatever MLflow's engine still holds open
+                with dst:
+                    dst.execute("DELETE FROM experiments WHERE experiment_id = 0")
+            finally:
+                src.close()
+                dst.close()
+            os.replace(build / "schema.db", template)
+        finally:
+            for left in (build / "store.db", build / "schema.db"):
+                left.unlink(missing_ok=True)
+            with contextlib.suppress(OSError):
+                build.rmdir()
+    return template
+
+
+def _is_schema(path: Path) -> bool:
+    """``path`` is an intact sqlite file with MLflow's tables and a migration head."""
+    import sqlite3
+    if not path.is_file():
+        return False
+    try:
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        try:
+            return con.execute("pragma quick_check").fetchone() == ("ok",) and \
+                len(con.execute("select version_num from alembic_version").fetchall()) == 1 and \
+                con.execute("select count(*) from experiments").fetchone() == (0,)
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return False
+
+
+def _start_from_template(db: Path) -> bool:
+    """Put a copy of the schema template at ``db`` (by rename: a store is never half-copied);
+    True if it did. Any failure leaves ``db`` as it was, for MLflow to create the usual way."""
+    part = db.with_name(f".{db.name}.{os.getpid()}.part")
+    try:
+        template = schema_template()
+        if template is None:
+            return False
+        shutil.copyfile(template, part)
+        os.replace(part, db)
+        return True
+    except Exception as err:   # the cache is a shortcut, never a reason to fail
+        log.debug("store template not used (%s): MLflow creates %s", err, db)
+        return False
+    finally:
+        part.unlink(missing_ok=True)
 
 
 class Tracker:

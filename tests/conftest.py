@@ -11,11 +11,15 @@ import shutil
 import sqlite3
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+# The schema template of fresh MLflow stores (dpnlab.tracking.schema_template): one per test
+# session's machine, shared by the xdist workers and the CLI subprocesses, never the user's ~/.cache.
+os.environ.setdefault("DPNLAB_CACHE_DIR", str(Path(tempfile.gettempdir()) / f"dpnlab-test-cache-{os.getuid()}"))
 
 
 def cli_env() -> dict[str, str]:
@@ -38,9 +42,10 @@ def dpnlab_command() -> list[str]:
     return [sys.executable, "-c", "import sys; from dpnlab.cli import main; sys.exit(main())"]
 
 
-def run_cli(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
-    """``dpnlab <args>`` as a user runs it, in ``cwd``."""
-    return subprocess.run([*dpnlab_command(), *map(str, args)], cwd=cwd, env=cli_env(),
+def run_cli(args: list[str], cwd: Path, timeout: float = 300,
+            env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """``dpnlab <args>`` as a user runs it, in ``cwd`` (``env``: variables added to :func:`cli_env`)."""
+    return subprocess.run([*dpnlab_command(), *map(str, args)], cwd=cwd, env=cli_env() | (env or {}),
                           capture_output=True, text=True, timeout=timeout)
 
 

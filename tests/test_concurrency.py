@@ -1,6 +1,7 @@
 """Parallel writers on ONE embedded sqlite store (issue 4, item 4).
 
-Four processes open a *fresh* store at the same instant (MLflow's schema creation and
+Four processes open a *fresh* store at the same instant (with a fresh cache they race to build
+the schema template of dpnlab.tracking; with the cache off MLflow's schema creation and
 alembic migrations race: "table alembic_version already exists", "duplicate column name"),
 then each logs many metric batches at the same time. Every value must arrive and no
 writer may fail on "database is locked".
@@ -43,7 +44,10 @@ def _writer(uri: str, art: str, idx: int, barrier, queue) -> None:
         raise
 
 
-def test_four_writers_fresh_store_lose_nothing(tmp_path: Path):
+@pytest.mark.parametrize("cache", ["fresh", pytest.param("off", marks=pytest.mark.slow)])
+def test_four_writers_fresh_store_lose_nothing(tmp_path: Path, monkeypatch, cache: str):
+    """cache=fresh: the four also race to build the schema template; off: to migrate the file."""
+    monkeypatch.setenv("DPNLAB_CACHE_DIR", str(tmp_path / "cache") if cache == "fresh" else "off")
     db = tmp_path / "store" / "mlflow.db"
     uri = f"sqlite:///{db}"
     ctx = mp.get_context("spawn")                # like joblib/loky and submitit: fresh interpreters

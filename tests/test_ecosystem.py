@@ -40,7 +40,8 @@ def smoke(tmp_path_factory) -> dict:
     (home / "conf").mkdir()
     (home / "conf" / "__init__.py").write_text('raise ImportError("the user\'s own conf/ was imported")\n')
     (home / "conf" / "config.yaml").write_text("seed: this is not dpnlab's config\n")
-    env = cli_env() | {"PYTHONPATH": str(home)}   # the cwd first on sys.path, as `python -m` / Jupyter put it
+    env = cli_env() | {"PYTHONPATH": str(home),   # the cwd first on sys.path, as `python -m` / Jupyter put it
+                       "DPNLAB_CACHE_DIR": "off"}   # MLflow migrates the fresh store: its INFO lines are the witness
     proc = subprocess.run([*dpnlab_command(), *SMOKE], cwd=home, env=env, capture_output=True, text=True,
                           timeout=900)
     return {"home": home, "proc": proc, "terminal": proc.stdout + proc.stderr}

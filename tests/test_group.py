@@ -23,6 +23,7 @@ import torch
 from conftest import cli_env, dpnlab_command, run_cli, run_count
 from mlflow.tracking import MlflowClient
 
+from dpnlab import precision
 from dpnlab.commands.group_job import seed_config
 from dpnlab.config import compose
 from dpnlab.group import Group
@@ -113,9 +114,14 @@ def test_a_diverged_seed_stops_alone(tmp_path):
     assert _max_diff(runs[0].agent.net, ref.agent.net) < TOL
 
 
-def test_bf16_group_learns_like_fp32(tmp_path):
+def test_bf16_group_learns_like_fp32(tmp_path, monkeypatch):
     """learn.precision=bf16: autocast network passes, fp32 weights; the same episodes are
-    collected while the greedy actions agree, and the weights stay close to the fp32 ones."""
+    collected while the greedy actions agree, and the weights stay close to the fp32 ones.
+
+    The CPU-flag guard (a speed policy, tested in test_precision) is lifted here: torch's CPU
+    autocast computes bf16 on any x86 CPU, natively or emulated, so the numbers are the same
+    and the test runs on CI machines without AMX-BF16/AVX512-BF16."""
+    monkeypatch.setattr(precision, "cpu_has_bf16", lambda: True)
     cfg = compose([*BASE, "algo=ddpn", "seeds=[0,1]", "learn.precision=bf16"])
     runs = [Run(seed_config(cfg, s), tmp_path) for s in cfg.seeds]
     assert runs[0].precision == "bf16"

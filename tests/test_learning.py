@@ -50,7 +50,7 @@ EVAL_STREAM = 3        # episode-seed stream not used by training (0), eval (1) 
 def make_cfg(*overrides: str):
     from hydra import compose, initialize_config_module
     with initialize_config_module("dpnlab_conf", version_base=None):
-        return validate(compose("config", overrides=["task=reacher", "device=cpu", "threads=2", *overrides]))
+        return validate(compose("config", overrides=["task=reacher", "device=cpu", "threads=1", *overrides]))
 
 
 def _timers() -> dict:

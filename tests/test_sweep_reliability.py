@@ -55,7 +55,7 @@ def _trials(cwd: Path) -> dict[str, list[str]]:
 # ------------------------------------------------------------------------------ item 2
 def test_sweep_of_seed_groups_keeps_its_parent_run_and_its_terminal_clean(tmp_path):
     p = run_cli(["sweep", "experiment=smoke", "eta=1,2", "seeds=[0,1]", "iterations=1", "threads=1"], tmp_path,
-                timeout=900)
+                timeout=900, env={"DPNLAB_CACHE_DIR": "off"})   # MLflow migrates the fresh store (its lines: below)
     assert p.returncode == 0, (p.stdout + p.stderr)[-3000:]
     sweep = _sweep_dir(tmp_path)
     parent = json.loads((sweep / "parent.json").read_text())
