@@ -18,9 +18,11 @@
 #   dpnlab sweep experiment=fig5_cpu init=none algo=ddpn,dpn
 # and for U = 80 `dpnlab sweep experiment=fig5_u80_5dof algo=ddpn` (DPN, DQN, Dueling DQN:
 # docs/results/fig5_u80_5dof/runs.csv, imported with `dpnlab import`).
-# Wall time on 2 CPU cores, two one-thread jobs (not run yet; estimated from
-# bench/bench_update.py): per seed DDPN ≈ 10, 29 min and DPN ≈ 8, 23 min at U = 10, 30:
-# ≈ 75 min for the sweep; with flush_denormal (default since 0dea62f) likely less.
+# Wall time on 2 CPU cores, two one-thread jobs. Estimated from bench/bench_update.py on the
+# faster machine: per seed DDPN ≈ 10, 29 min and DPN ≈ 8, 23 min at U = 10, 30. Measured
+# 2026-12-17 on the slower one (Xeon @ 2.00 GHz, no AMX; the test suite running beside it):
+#   dpnlab sweep experiment=fig5_uscan learn.epochs=10     (the U = 10 cell alone)
+# DPN 64 min, DDPN 78 min per 2-seed group job; U = 30 there ≈ 3x that (not run yet).
 defaults:
   - override /task: reacher
   - override /hydra/launcher: joblib
