@@ -13,12 +13,14 @@ import logging
 import os
 import random
 import shutil
+import sqlite3
 import subprocess
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TypeVar
 
+import mlflow
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
@@ -160,9 +162,6 @@ def schema_template() -> Path | None:
     """An empty, fully migrated MLflow sqlite store for this MLflow version, without the Default
     experiment (whose artifact location MLflow derives from the working directory at creation).
     Built once, under its own lock, and written by rename: a template is never half-written."""
-    import sqlite3
-
-    import mlflow
     root = cache_dir()
     if root is None:
         return None
@@ -199,11 +198,10 @@ def schema_template() -> Path | None:
 
 def _is_schema(path: Path) -> bool:
     """``path`` is an intact sqlite file with MLflow's tables and a migration head."""
-    import sqlite3
     if not path.is_file():
         return False
     try:
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        con = sqlite3.connect(path)
         try:
             return con.execute("pragma quick_check").fetchone() == ("ok",) and \
                 len(con.execute("select version_num from alembic_version").fetchall()) == 1 and \
