@@ -2,6 +2,10 @@
 # Paper Fig. 9: flipping a handkerchief (Table 2), Dueling DPN vs Dueling DQN, with and
 # without prior-policy initialisation, with the supervised and random reference lines.
 #   dpnlab sweep experiment=fig9_handkerchief
+# Measured wall times (2 cores, threads=1): DDPN+demo 98 min a seed alone, Dueling DQN+demo 13 min
+# (seed 0) and 29 min (seeds 1-2 as a group), supervised + random 15 min (seed 0) on the faster
+# machine (2026-12-15); Dueling DQN without demos, seeds 0-2 as a group, 75 min on the slower Xeon
+# @ 2.00 GHz (2026-12-17, other work beside it). DDPN without demos: ≈ 4 h a seed there (estimate).
 defaults:
   - override /task: handkerchief
 tracking:
