@@ -15,6 +15,7 @@ import random
 import shutil
 import sqlite3
 import subprocess
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -173,10 +174,7 @@ def schema_template() -> Path | None:
         if _is_schema(template):
             return template
         template.unlink(missing_ok=True)    # not a store (damaged by hand, a foreign file): rebuilt
-        build = root / f".build-{os.getpid()}"
-        for stale in (build / "store.db", build / "schema.db"):
-            stale.unlink(missing_ok=True)
-        build.mkdir(exist_ok=True)
+        build = Path(tempfile.mkdtemp(prefix=".build-", dir=root))
         try:
             MlflowClient(tracking_uri=f"sqlite:///{build / 'store.db'}")   # the migrations, once
             src, dst = sqlite3.connect(build / "store.db"), sqlite3.connect(build / "schema.db")
@@ -189,10 +187,7 @@ def schema_template() -> Path | None:
                 dst.close()
             os.replace(build / "schema.db", template)
         finally:
-            for left in (build / "store.db", build / "schema.db"):
-                left.unlink(missing_ok=True)
-            with contextlib.suppress(OSError):
-                build.rmdir()
+            shutil.rmtree(build, ignore_errors=True)
     return template
 
 

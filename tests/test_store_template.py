@@ -58,9 +58,9 @@ def test_a_store_from_the_template_is_the_store_mlflow_makes(tmp_path, monkeypat
         assert copied[key] == mlflow_made[key], key
     assert copied["rows"]["experiments"] == 1 and copied["rows"]["runs"] == 0
     (exp_id, name, location, stage, created, updated, ws), = copied["default"]
-    assert (exp_id, name, stage, ws) == mlflow_made["default"][0][:2] + mlflow_made["default"][0][3:4] + \
-        mlflow_made["default"][0][6:]
-    assert location == mlflow_made["default"][0][2].replace(str(tmp_path / "a"), str(tmp_path / "b"))
+    (ref_id, ref_name, ref_location, ref_stage, _, _, ref_ws), = mlflow_made["default"]
+    assert (exp_id, name, stage, ws) == (ref_id, ref_name, ref_stage, ref_ws)
+    assert location == ref_location.replace(str(tmp_path / "a"), str(tmp_path / "b"))
     assert location == str(tmp_path / "b" / "mlruns" / "0")      # where MLflow puts it: by the cwd, now
     assert t0 <= created == updated <= t1
     # a second store copies the same template (nothing rebuilt)
