@@ -1,5 +1,5 @@
-"""Pictures of episodes, drawn from frames: the run's rollout strip (matplotlib), annotated
-frames, frame strips and GIFs (PIL). Pure drawing: no run, store or env is touched here, so
+"""Pictures of episodes, drawn from frames with PIL: the run's rollout strip, annotated frames,
+frame strips and GIFs. Pure drawing: no run, store or env is touched here, so
 the training phases (``rollout.png``) and ``dpnlab rollout``/``gradcam`` share it.
 """
 
@@ -17,22 +17,16 @@ STRIP_GAP = 4         # px of white between the strip's frames
 
 
 # ---------------------------------------------------------------------------- the run's strip
-def save_strip(frames, path: Path, title: str) -> Path:
-    """Frames side by side with their step numbers (like the paper's Figs. 8 and 10)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    n = len(frames)
-    fig, axes = plt.subplots(1, n, figsize=(1.6 * n, 1.9), squeeze=False)
-    for k, (ax, f) in enumerate(zip(axes[0], frames)):
-        ax.imshow(f.squeeze(), cmap="gray" if f.ndim == 2 or f.shape[-1] == 1 else None)
-        ax.set_title(f"{k}", fontsize=8)
-        ax.axis("off")
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+STRIP_FRAMES = 12    # at most this many frames in the strip a finished run logs
+
+
+def save_strip(frames: Sequence[np.ndarray], path: Path, title: str, max_frames: int = STRIP_FRAMES) -> Path:
+    """An episode's frames (reset frame first) side by side, each labelled with its step, at most
+    ``max_frames`` spread evenly (like the paper's Figs. 8 and 10): the strip every finished run
+    logs. Drawn with PIL like ``dpnlab rollout``'s: matplotlib's import and layout cost 1-2 s
+    at the end of each run, more than a smoke run's whole training."""
+    tiles = [annotate(frames[k], f"t={k}") for k in strip_steps(len(frames), max_frames)]
+    return save_png(strip_image(tiles, title), path)
 
 
 # ---------------------------------------------------------------------------- drawing

@@ -164,8 +164,9 @@ class Run:
         st.history.append({"step": st.samples, **metrics})
         return metrics
 
-    def greedy_frames(self, max_frames: int = 12) -> list[np.ndarray]:
-        """Frames (render_mode rgb_array) of one greedy episode, for the rollout strip (Figs. 8, 10)."""
+    def greedy_frames(self) -> list[np.ndarray]:
+        """Frames (render_mode rgb_array) of one greedy episode, reset frame first, for the
+        rollout strip (Figs. 8, 10)."""
         env = make_env(self.cfg, render_mode="rgb_array")
         frames = []
         try:
@@ -178,9 +179,6 @@ class Run:
                     break
         finally:
             env.close()
-        if len(frames) > max_frames:
-            keep = np.linspace(0, len(frames) - 1, max_frames).round().astype(int)
-            frames = [frames[i] for i in keep]
         return frames
 
     # ------------------------------------------------------------------ checkpoints

@@ -77,18 +77,19 @@ def stop(proc: subprocess.Popen, sig: int) -> tuple[int, str]:
 
 
 # ------------------------------------------------------------------------------ signals
-SIGNAL_CASES = [
-    ("initialisation", signal.SIGTERM),
-    ("iteration", signal.SIGINT),
-    ("evaluation", signal.SIGTERM),
-    pytest.param("initialisation", signal.SIGINT, marks=pytest.mark.slow),
-    pytest.param("iteration", signal.SIGTERM, marks=pytest.mark.slow),
-    pytest.param("evaluation", signal.SIGINT, marks=pytest.mark.slow),
+SIGNAL_CASES = [   # (phase, signal, resume afterwards): each phase and each signal by default
+    ("initialisation", signal.SIGTERM, True),
+    ("iteration", signal.SIGINT, True),
+    ("evaluation", signal.SIGTERM, False),    # its resume repeats the 5000 greedy steps: slow below
+    pytest.param("initialisation", signal.SIGINT, True, marks=pytest.mark.slow),
+    pytest.param("iteration", signal.SIGTERM, True, marks=pytest.mark.slow),
+    pytest.param("evaluation", signal.SIGINT, True, marks=pytest.mark.slow),
 ]
 
 
-@pytest.mark.parametrize("phase, sig", SIGNAL_CASES, ids=lambda v: v if isinstance(v, str) else v.name)
-def test_signal_in_each_phase_kills_the_run_and_resume_from_elsewhere_completes_it(tmp_path, phase, sig):
+@pytest.mark.parametrize("phase, sig, resume", SIGNAL_CASES,
+                         ids=lambda v: v if isinstance(v, str) else getattr(v, "name", "resume" if v else "no-resume"))
+def test_signal_in_each_phase_kills_the_run_and_resume_from_elsewhere_completes_it(tmp_path, phase, sig, resume):
     proc = start_train(tmp_path, ["iterations=1", *PHASES[phase]])
     ckpt = tmp_path / "runs" / "r" / "checkpoint.pt"
     wait_for(ckpt, proc)            # written when the run starts (iteration 0): the phase begins now
@@ -104,6 +105,8 @@ def test_signal_in_each_phase_kills_the_run_and_resume_from_elsewhere_completes_
     assert run.data.tags["status"] == "killed"
     assert checkpoint_iteration(ckpt) == 0     # valid, and the interrupted iteration is not in it
 
+    if not resume:
+        return
     elsewhere = tmp_path / "elsewhere"        # resume works from any directory
     elsewhere.mkdir()
     res = run_cli(["train", f"resume={tmp_path / 'runs' / 'r'}"], cwd=elsewhere, timeout=900)

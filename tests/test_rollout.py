@@ -124,6 +124,37 @@ def test_strip_shows_each_frame_with_its_env_reward(rolled, loaded):
             assert not np.array_equal(got, wrong)
 
 
+def _tiles_of(strip: np.ndarray, n: int, th: int, tw: int) -> list[np.ndarray]:
+    from dpnlab.figures import STRIP_GAP
+    assert strip.shape[1] == n * tw + (n - 1) * STRIP_GAP and strip.shape[0] > th
+    top = strip.shape[0] - th
+    return [strip[top:, k * (tw + STRIP_GAP):k * (tw + STRIP_GAP) + tw] for k in range(n)]
+
+
+def test_the_strip_train_logs_is_its_greedy_episode_each_frame_labelled_with_its_step(trained, rolled, loaded):
+    """``rollout.png`` of the finished run: the greedy episode ``dpnlab rollout`` replays (same
+    reset seed), every frame labelled ``t=<step>``."""
+    from dpnlab.figures import annotate
+    record = json.loads((rolled.out / "rollout.json").read_text())
+    _, renders, _ = replay(loaded.cfg, record["reset_seed"], record["actions"])
+    tiles = [annotate(f, f"t={k}") for k, f in enumerate(renders)]
+    strip = np.asarray(Image.open(trained.run_dir / "rollout.png").convert("RGB"))
+    for k, got in enumerate(_tiles_of(strip, len(tiles), *tiles[0].shape[:2])):
+        np.testing.assert_array_equal(got, tiles[k], err_msg=f"strip frame {k}")
+
+
+def test_a_long_episode_strip_keeps_12_frames_spread_evenly_labelled_with_their_steps(tmp_path):
+    from dpnlab.figures import annotate, save_strip
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (84, 84, 1), dtype=np.uint8) for _ in range(31)]   # the reacher: T=30
+    strip = np.asarray(Image.open(save_strip(frames, tmp_path / "s.png", "title")).convert("RGB"))
+    steps = [0, 3, 5, 8, 11, 14, 16, 19, 22, 25, 27, 30]        # round(linspace(0, 30, 12))
+    tiles = [annotate(frames[k], f"t={k}") for k in steps]
+    for got, step, tile in zip(_tiles_of(strip, 12, *tiles[0].shape[:2]), steps, tiles):
+        np.testing.assert_array_equal(got, tile, err_msg=f"step {step}")
+    assert not np.array_equal(tiles[1], annotate(frames[3], "t=1"))     # the label is the step, not the index
+
+
 def test_gif_has_one_frame_per_step_each_labelled(rolled, loaded):
     from dpnlab.rollout import annotate, frame_label
     record = json.loads((rolled.out / "rollout.json").read_text())

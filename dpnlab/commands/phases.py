@@ -284,7 +284,8 @@ def log_artifacts(tracker, run, out_dir: Path) -> None:
     try:
         frames = run.greedy_frames()
         strip = out_dir / "rollout.png"
-        save_strip(frames, strip, f"greedy episode — {run.cfg.task.name} {run.cfg.algo.name}")
+        cfg = run.cfg
+        save_strip(frames, strip, f"greedy episode - {cfg.task.name} {cfg.algo.name} eta={cfg.eta:g} seed={cfg.seed}")
         tracker.log_artifact(strip, "figures")
     except Exception as err:  # a figure must never fail a finished run
         log.warning("rollout strip not saved: %s", err)
