@@ -23,8 +23,8 @@ STRIP_FRAMES = 12    # at most this many frames in the strip a finished run logs
 def save_strip(frames: Sequence[np.ndarray], path: Path, title: str, max_frames: int = STRIP_FRAMES) -> Path:
     """An episode's frames (reset frame first) side by side, each labelled with its step, at most
     ``max_frames`` spread evenly (like the paper's Figs. 8 and 10): the strip every finished run
-    logs. Drawn with PIL like ``dpnlab rollout``'s: matplotlib's import and layout cost 1-2 s
-    at the end of each run, more than a smoke run's whole training."""
+    logs. Drawn with PIL like ``dpnlab rollout``'s: matplotlib's import and layout cost ≈ 1.3 s
+    of CPU at the end of each run (PIL 0.1 s), a real share of a smoke run and of every CLI test."""
     tiles = [annotate(frames[k], f"t={k}") for k in strip_steps(len(frames), max_frames)]
     return save_png(strip_image(tiles, title), path)
 
