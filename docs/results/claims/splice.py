@@ -11,6 +11,7 @@ experiments it holds; this keeps the others as they were and says so in claims.m
 import argparse
 
 import pandas as pd
+
 from dpnlab.commands.claims import markdown, readme_table
 
 ap = argparse.ArgumentParser()
