@@ -17,6 +17,11 @@ STRIP_GAP = 4         # px of white between the strip's frames
 
 
 # ---------------------------------------------------------------------------- the run's strip
+def run_title(cfg, what: str) -> str:
+    """``what`` and the run it is of (task, algorithm, η, seed): the title of every strip and grid."""
+    return f"{what} - {cfg.task.name} {cfg.algo.name} eta={cfg.eta:g} seed={cfg.seed}"
+
+
 STRIP_FRAMES = 12    # at most this many frames in the strip a finished run logs
 
 

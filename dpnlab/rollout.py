@@ -37,6 +37,7 @@ from dpnlab.figures import (  # noqa: F401  (the pictures' names, reached from h
     STRIP_GAP,
     annotate,
     frame_label,
+    run_title,
     save_gif,
     save_png,
     save_strip,
@@ -201,10 +202,6 @@ def play_greedy(cfg: Config, agent, seed: int) -> Episode:
     return ep
 
 
-def _title(cfg: Config, what: str) -> str:
-    return f"{what} - {cfg.task.name} {cfg.algo.name} eta={cfg.eta:g} seed={cfg.seed}"
-
-
 # ---------------------------------------------------------------------------- commands
 def _prepare(argv: Sequence[str], keys: Sequence[str]) -> tuple[dict[str, str], Loaded, Path]:
     args = parse_args(argv, keys)
@@ -255,7 +252,7 @@ def _command(argv: Sequence[str], body, keys: Sequence[str]) -> int:
 def _rollout(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path) -> dict[str, list[Path]]:
     tiles = [annotate(f, frame_label(k, ep.rewards[k - 1] if k else None)) for k, f in enumerate(ep.frames)]
     shown = strip_steps(len(tiles), int(args.get("frames", 12)))
-    title = _title(loaded.cfg, f"greedy episode, mean step reward {np.mean(ep.rewards):+.3f}")
+    title = run_title(loaded.cfg, f"greedy episode, mean step reward {np.mean(ep.rewards):+.3f}")
     out.mkdir(parents=True, exist_ok=True)
     strip = save_png(strip_image([tiles[k] for k in shown], title), out / "rollout_strip.png")
     gif = save_gif(tiles, out / "rollout.gif")
@@ -289,7 +286,7 @@ def _gradcam(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path
     empty = np.full_like(tiles[0], 255)
     rows = [tiles[i:i + GRID_COLS] for i in range(0, len(tiles), GRID_COLS)]
     rows = [r + [empty] * (len(rows[0]) - len(r)) for r in rows]
-    grid_rows = [strip_image(r, _title(loaded.cfg, f"Grad-CAM ({target}) of the greedy action") if i == 0 else "")
+    grid_rows = [strip_image(r, run_title(loaded.cfg, f"Grad-CAM ({target}) of the greedy action") if i == 0 else "")
                  for i, r in enumerate(rows)]
     grid = save_png(np.concatenate(grid_rows, axis=0), out / f"{stem}_grid.png")
     data = out / f"{stem}.npz"

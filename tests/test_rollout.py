@@ -104,6 +104,13 @@ def test_rollout_replays_the_greedy_episode_with_the_envs_rewards(trained, rolle
         assert str(rolled.out / name) in rolled.proc.stdout
 
 
+def _tiles_of(strip: np.ndarray, n: int, th: int, tw: int) -> list[np.ndarray]:
+    from dpnlab.rollout import STRIP_GAP
+    assert strip.shape[1] == n * tw + (n - 1) * STRIP_GAP and strip.shape[0] > th
+    top = strip.shape[0] - th
+    return [strip[top:, k * (tw + STRIP_GAP):k * (tw + STRIP_GAP) + tw] for k in range(n)]
+
+
 def test_strip_shows_each_frame_with_its_env_reward(rolled, loaded):
     from dpnlab.rollout import annotate, frame_label
     record = json.loads((rolled.out / "rollout.json").read_text())
@@ -111,24 +118,11 @@ def test_strip_shows_each_frame_with_its_env_reward(rolled, loaded):
     tiles = [annotate(f, frame_label(k, rewards[k - 1] if k else None)) for k, f in enumerate(renders)]
     assert record["strip_frames"] == list(range(STEPS + 1))          # frames=12 > 6: all shown
     strip = np.asarray(Image.open(rolled.out / "rollout_strip.png").convert("RGB"))
-    th, tw = tiles[0].shape[:2]
-    from dpnlab.rollout import STRIP_GAP
-    assert strip.shape[1] == len(tiles) * tw + (len(tiles) - 1) * STRIP_GAP
-    assert strip.shape[0] > th
-    top = strip.shape[0] - th
-    for k, tile in enumerate(tiles):
-        got = strip[top:, k * (tw + STRIP_GAP):k * (tw + STRIP_GAP) + tw]
+    for k, (got, tile) in enumerate(zip(_tiles_of(strip, len(tiles), *tiles[0].shape[:2]), tiles)):
         np.testing.assert_array_equal(got, tile, err_msg=f"strip frame {k}")
         if k:   # the comparison sees the text: a wrong reward on the same picture does not match
             wrong = annotate(renders[k], frame_label(k, rewards[k - 1] + 0.5))
             assert not np.array_equal(got, wrong)
-
-
-def _tiles_of(strip: np.ndarray, n: int, th: int, tw: int) -> list[np.ndarray]:
-    from dpnlab.figures import STRIP_GAP
-    assert strip.shape[1] == n * tw + (n - 1) * STRIP_GAP and strip.shape[0] > th
-    top = strip.shape[0] - th
-    return [strip[top:, k * (tw + STRIP_GAP):k * (tw + STRIP_GAP) + tw] for k in range(n)]
 
 
 def test_the_strip_train_logs_is_its_greedy_episode_each_frame_labelled_with_its_step(trained, rolled, loaded):

@@ -27,7 +27,7 @@ from dpnlab import console
 from dpnlab.commands.common import JOB, SUMMARY, hydra_tags
 from dpnlab.commands.guard import Phase, ended_run
 from dpnlab.config import Config, ConfigError, to_flat_params
-from dpnlab.figures import save_strip
+from dpnlab.figures import run_title, save_strip
 from dpnlab.group import Group
 from dpnlab.loop import CHECKPOINT, Run
 from dpnlab.metrics import Diverged
@@ -284,8 +284,7 @@ def log_artifacts(tracker, run, out_dir: Path) -> None:
     try:
         frames = run.greedy_frames()
         strip = out_dir / "rollout.png"
-        cfg = run.cfg
-        save_strip(frames, strip, f"greedy episode - {cfg.task.name} {cfg.algo.name} eta={cfg.eta:g} seed={cfg.seed}")
+        save_strip(frames, strip, run_title(run.cfg, "greedy episode"))
         tracker.log_artifact(strip, "figures")
     except Exception as err:  # a figure must never fail a finished run
         log.warning("rollout strip not saved: %s", err)
