@@ -22,6 +22,7 @@ import pytest
 import torch
 from conftest import cli_env, dpnlab_command, run_cli, run_count
 from mlflow.tracking import MlflowClient
+from test_cli import run_inproc
 
 from dpnlab import precision
 from dpnlab.commands.group_job import seed_config
@@ -190,9 +191,11 @@ def _iterations_in(ckpt: Path) -> int:
         return -1
 
 
-def test_two_seed_group_runs_and_checkpoints_complete_and_resume_after_kill_9(tmp_path):
+def test_two_seed_group_runs_and_checkpoints_complete_and_resume_after_kill_9(tmp_path, capsys):
+    """The killed group and its resume are processes of their own; the uninterrupted reference and
+    the resume of the finished group run in this process (the same code, without seconds of imports)."""
     args = ["train", "experiment=smoke", "seeds=[0,1]", "iterations=3", "learn.epochs=4", "threads=1"]
-    ref = run_cli([*args, "tracking.experiment=ref", "hydra.run.dir=runs/ref"], cwd=tmp_path, timeout=600)
+    ref = run_inproc([*args, "tracking.experiment=ref", "hydra.run.dir=runs/ref"], tmp_path, capsys)
     assert ref.returncode == 0, ref.stderr[-2000:]
     ref_runs = _group_runs(tmp_path, "ref")
     assert set(ref_runs) == {0, 1}
@@ -227,7 +230,7 @@ def test_two_seed_group_runs_and_checkpoints_complete_and_resume_after_kill_9(tm
         assert _steps(tmp_path, got[seed]) == [10, 20, 30]              # no step missing, none twice
         for key in ("train/avg_reward", "eval/avg_reward"):
             assert got[seed].data.metrics[key] == ref_runs[seed].data.metrics[key], (seed, key)
-    again = run_cli(["train", "resume=runs/k"], cwd=tmp_path)
+    again = run_inproc(["train", "resume=runs/k"], tmp_path, capsys)
     assert again.returncode == 0 and "already finished" in again.stdout
 
 

@@ -52,9 +52,11 @@ def _iterations_in(ckpt: Path) -> int:
         return -1
 
 
-def test_kill_9_mid_iteration_then_resume_equals_uninterrupted(tmp_path):
+def test_kill_9_mid_iteration_then_resume_equals_uninterrupted(tmp_path, capsys):
+    """The killed run and its resume are processes of their own; the uninterrupted reference and
+    the resume of the finished run run in this process (the same code, without seconds of imports)."""
     args = [*SMOKE, "iterations=3", "learn.epochs=4"]
-    ref = run_cli(["train", *args, "tracking.experiment=ref", "hydra.run.dir=runs/ref"], cwd=tmp_path)
+    ref = run_inproc(["train", *args, "tracking.experiment=ref", "hydra.run.dir=runs/ref"], tmp_path, capsys)
     assert ref.returncode == 0, ref.stderr[-2000:]
 
     job = tmp_path / "runs" / "k"
@@ -88,7 +90,7 @@ def test_kill_9_mid_iteration_then_resume_equals_uninterrupted(tmp_path):
     # params were logged once, at the start (MLflow would refuse a changed re-log)
     assert b.data.params == a.data.params | {"tracking.experiment": "killed"}
 
-    again = run_cli(["train", f"resume={b.info.run_id}"], cwd=tmp_path)   # by MLflow run id
+    again = run_inproc(["train", f"resume={b.info.run_id}"], tmp_path, capsys)   # by MLflow run id
     assert again.returncode == 0
     assert "already finished" in again.stdout
     assert series(tmp_path, only_run(tmp_path, "killed")) == sb

@@ -79,7 +79,9 @@ def stop(proc: subprocess.Popen, sig: int) -> tuple[int, str]:
 # ------------------------------------------------------------------------------ signals
 SIGNAL_CASES = [   # (phase, signal, resume afterwards): each phase and each signal by default
     ("initialisation", signal.SIGTERM, True),
-    ("iteration", signal.SIGINT, True),
+    # resumed in the slow twin; a resume after a kill inside an iteration is checked value for
+    # value by test_reliability's kill -9 test
+    ("iteration", signal.SIGINT, False),
     ("evaluation", signal.SIGTERM, False),    # its resume repeats the 5000 greedy steps: slow below
     pytest.param("initialisation", signal.SIGINT, True, marks=pytest.mark.slow),
     pytest.param("iteration", signal.SIGTERM, True, marks=pytest.mark.slow),
@@ -135,18 +137,19 @@ def test_divergence_during_demo_initialisation_marks_the_run_failed(tmp_path):
     assert run.data.tags["diverged_iteration"] == "0" and run.data.tags["ended_in"] == "initialisation"
 
 
-def test_a_failure_at_the_end_is_not_finished_and_resume_repeats_the_end(tmp_path):
+def test_a_failure_at_the_end_is_not_finished_and_resume_repeats_the_end(tmp_path, capsys):
     """A run whose iterations are all checkpointed but whose MLflow run did not end FINISHED
-    (the artifact upload failed, a kill during it) is completed by resume, not 'already finished'."""
-    ok = run_cli(["train", *SMOKE, "iterations=1", "hydra.run.dir=runs/r"], cwd=tmp_path, timeout=900)
+    (the artifact upload failed, a kill during it) is completed by resume, not 'already finished'.
+    In-process: no signal is involved, and each CLI process would cost seconds of imports."""
+    ok = run_inproc(["train", *SMOKE, "iterations=1", "hydra.run.dir=runs/r"], tmp_path, capsys)
     assert ok.returncode == 0, ok.stderr[-2000:]
     run = only_run(tmp_path)
     client(tmp_path).set_terminated(run.info.run_id, "FAILED")
-    res = run_cli(["train", "resume=runs/r"], cwd=tmp_path, timeout=900)
+    res = run_inproc(["train", "resume=runs/r"], tmp_path, capsys)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "already finished" not in res.stdout
     assert only_run(tmp_path).info.status == "FINISHED"
-    again = run_cli(["train", "resume=runs/r"], cwd=tmp_path, timeout=900)
+    again = run_inproc(["train", "resume=runs/r"], tmp_path, capsys)
     assert again.returncode == 0 and "already finished" in again.stdout
 
 
