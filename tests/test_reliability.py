@@ -97,8 +97,8 @@ def test_kill_9_mid_iteration_then_resume_equals_uninterrupted(tmp_path, capsys)
 
 
 # ------------------------------------------------------------------------------ divergence
-def test_divergence_single_run_fails_with_reason(tmp_path):
-    proc = run_cli(["train", *SMOKE, "algo=ddpn", "eta=1000"], cwd=tmp_path)
+def test_divergence_single_run_fails_with_reason(tmp_path, capsys):
+    proc = run_inproc(["train", *SMOKE, "algo=ddpn", "eta=1000"], tmp_path, capsys)   # the CLI's main, in-process
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("dpnlab: error:")]
     assert proc.returncode == 3, proc.stderr[-2000:]
     assert len(lines) == 1 and "diverged at iteration 1" in lines[0]

@@ -123,12 +123,13 @@ def test_signal_in_each_phase_kills_the_run_and_resume_from_elsewhere_completes_
         assert [m.step for m in client(tmp_path).get_metric_history(run.info.run_id, "init/loss")] == [0]
 
 
-def test_divergence_during_demo_initialisation_marks_the_run_failed(tmp_path):
-    """Seen: 'diverged at iteration None … (MLflow run marked FAILED)' with the run RUNNING."""
+def test_divergence_during_demo_initialisation_marks_the_run_failed(tmp_path, capsys):
+    """Seen: 'diverged at iteration None … (MLflow run marked FAILED)' with the run RUNNING.
+    In-process (the CLI's main): no signal is involved."""
     from dpnlab.tracking import open_store
     open_store(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")    # no migration lines on stderr
     # η=1e30: exp(η·A) of Eq. 17 overflows at the first minibatch of Algorithm 2
-    proc = run_cli(["train", *SMOKE, "algo=ddpn", "eta=1e30", "init=demo"], cwd=tmp_path, timeout=900)
+    proc = run_inproc(["train", *SMOKE, "algo=ddpn", "eta=1e30", "init=demo"], tmp_path, capsys)
     lines = error_lines(proc.stderr)
     assert proc.returncode == 3, proc.stderr[-2000:]
     assert len(lines) == 1 and "diverged during demo initialisation" in lines[0], lines
