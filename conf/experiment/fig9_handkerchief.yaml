@@ -5,8 +5,8 @@
 # Measured wall times (2 cores, threads=1): DDPN+demo 98 min a seed alone, Dueling DQN+demo 13 min
 # (seed 0) and 29 min (seeds 1-2 as a group), supervised + random 15 min (seed 0) on the faster
 # machine (2026-12-15); Dueling DQN without demos, seeds 0-2 as a group, 75 min on the slower Xeon
-# @ 2.00 GHz (2026-12-17, other work beside it); there also DDPN+demo 132 min a seed alone (seed 1),
-# random 83 min and supervised 72 min for seeds 0-2 as a group (beside another run).
+# @ 2.00 GHz (2026-12-17, other work beside it); there also DDPN+demo 132 min for seed 1 (one core),
+# random 83 min and supervised 72 min for seeds 0-2 as a group (each with another run beside it).
 # DDPN without demos: ≈ 2-4 h a seed there (estimate).
 defaults:
   - override /task: handkerchief
