@@ -47,7 +47,8 @@ from torch import nn
 
 from dpnlab.agents import agent_class, dqn
 from dpnlab.memory import Memory
-from dpnlab.stacked import StackedAgents, StackedForward
+from dpnlab.stacked import StackedAgents
+from dpnlab.stacked_forward import StackedForward
 
 VARIANTS = ("sequential", "vmap", "grouped", "grouped_cl", "grouped_compile")
 

@@ -6,7 +6,7 @@ minibatches can go through the network *together*: the S copies of
 :class:`dpnlab.nets.ImageNet` are stacked with :func:`torch.func.stack_module_state` and run
 with :func:`torch.func.functional_call` under :func:`torch.vmap` over the seed dimension
 (``forward="vmap"``), or as grouped convolutions + batched matmuls (``forward="grouped"``).
-Both are measured by ``bench/bench_stacked.py``.
+Both are :class:`dpnlab.stacked_forward.StackedForward`, measured by ``bench/bench_stacked.py``.
 
 What stays per seed, so that each seed learns exactly as it would alone
 (``tests/test_stacked.py`` checks it against :meth:`dpnlab.agents.dqn.Agent.update`):
@@ -17,8 +17,9 @@ What stays per seed, so that each seed learns exactly as it would alone
   (``learn.loss_threshold``) and its divergence: a seed whose loss turns non-finite stops
   alone, the others go on.
 * Adam and RMSprop are elementwise, so one optimiser over the stacked tensors is S
-  optimisers; :class:`StackedOptimizer` adds per-seed step counts and a mask so that a seed
-  that has stopped (early stop, divergence) is left untouched while the others step.
+  optimisers; :class:`dpnlab.stacked_optim.StackedOptimizer` adds per-seed step counts and a
+  mask so that a seed that has stopped (early stop, divergence) is left untouched while the
+  others step.
 
 The S :class:`~dpnlab.agents.dqn.Agent` objects are kept: their ``net`` and ``target``
 parameters become *views* into the stacked tensors, so acting, metrics and
@@ -35,7 +36,6 @@ fp32).
 from __future__ import annotations
 
 import contextlib
-import copy
 import math
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -43,20 +43,18 @@ from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor, nn
-from torch.func import functional_call, stack_module_state, vmap
+from torch import Tensor
+from torch.func import stack_module_state
 
 from dpnlab import targets
 from dpnlab.agents import dpn, dqn
 from dpnlab.memory import Batch, Memory
 from dpnlab.metrics import Diverged, backup_error
-from dpnlab.nets import ImageNet
+from dpnlab.stacked_forward import Params, StackedForward
+from dpnlab.stacked_optim import StackedOptimizer
 
 PRECISIONS = ("fp32", "bf16")
-FORWARDS = ("vmap", "grouped")
 SIGNAL_CHUNK = dqn.SIGNAL_CHUNK  # rows per seed per no-grad pass over D, as in the single-seed path
-
-Params = dict[str, Tensor]
 
 if TYPE_CHECKING:
     from dpnlab.config import Config
@@ -81,182 +79,6 @@ def autocast(device: torch.device, precision: str) -> contextlib.AbstractContext
     if precision == "fp32":
         return contextlib.nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16)
-
-
-# ----------------------------------------------------------------------------- forward passes
-def _sub(params: Params, prefix: str) -> Params:
-    return {k[len(prefix):]: v for k, v in params.items() if k.startswith(prefix)}
-
-
-class StackedForward:
-    """Outputs (S, B, |A|) float32 of S stacked ImageNets on uint8 inputs (S, B, H, W, C).
-
-    ``mode="vmap"``: ``functional_call`` of the meta-device template under ``torch.vmap``
-    (PyTorch lowers the batched conv to a grouped one itself). ``mode="grouped"``: the same
-    maths written out with ``groups=S`` convolutions over channel-concatenated inputs and
-    ``baddbmm`` for the fc layers. The head's outputs are cast to float32 *before* the dueling
-    aggregation, so under bf16 autocast only the convolutions and matmuls run in bf16.
-    """
-
-    memory_format = torch.contiguous_format   # of the grouped pass (bench: channels_last, measured no gain)
-
-    def __init__(self, template: ImageNet, mode: str = "vmap"):
-        if mode not in FORWARDS:
-            raise ValueError(f"forward: must be one of {FORWARDS}, got {mode!r}")
-        self.base = copy.deepcopy(template).to("meta")
-        self.mode = mode
-        self.dueling = self.base.head.startswith("dueling")
-        self.convs = [m for m in self.base.torso.convs if isinstance(m, nn.Conv2d)]
-        self.conv_names = [f"torso.convs.{i}" for i, m in enumerate(self.base.torso.convs)
-                           if isinstance(m, nn.Conv2d)]
-        self._vmapped = vmap(self._one)
-
-    def __call__(self, params: Params, obs: Tensor) -> Tensor:
-        if self.mode == "vmap":
-            return self._vmapped(params, obs)
-        return self._grouped(params, obs)
-
-    def _aggregate(self, v: Tensor | None, out: Tensor) -> Tensor:
-        """Head → outputs in fp32: Eq. 17 (dueling P), V + A − mean A (dueling Q) or plain."""
-        out = out.float()
-        if v is None:
-            return out
-        shape = out.shape
-        v, adv = v.float().reshape(-1, 1), out.reshape(-1, shape[-1])
-        if self.base.head == "dueling_p":
-            return targets.dueling_p(v, adv, self.base.eta).reshape(shape)
-        return targets.dueling_q(v, adv).reshape(shape)
-
-    # one seed, vmapped over the stack
-    def _one(self, params: Params, obs: Tensor) -> Tensor:
-        z = functional_call(self.base.torso, _sub(params, "torso."), (obs,))
-
-        def mlp(name: str) -> Tensor:
-            return functional_call(getattr(self.base, name), _sub(params, name + "."), (z,))
-
-        if self.dueling:
-            return self._aggregate(mlp("value"), mlp("advantage"))
-        return self._aggregate(None, mlp("out"))
-
-    # all seeds at once, written out
-    def _grouped(self, params: Params, obs: Tensor) -> Tensor:
-        S, B, H, W, C = obs.shape
-        fmt = self.memory_format
-        x = obs.permute(1, 0, 4, 2, 3).reshape(B, S * C, H, W).float().div_(255.0).contiguous(memory_format=fmt)
-        for name, conv in zip(self.conv_names, self.convs):
-            w, b = params[name + ".weight"], params[name + ".bias"]
-            x = F.conv2d(x, w.reshape(-1, *w.shape[2:]).contiguous(memory_format=fmt), b.reshape(-1),
-                         stride=conv.stride, padding=conv.padding, groups=S).relu_()
-        z = x.contiguous().reshape(B, S, -1).transpose(0, 1)   # (S, B, features), per seed C-major as nn.Flatten
-
-        def mlp(name: str) -> Tensor:
-            h = torch.baddbmm(params[f"{name}.0.bias"][:, None], z, params[f"{name}.0.weight"].transpose(1, 2))
-            return torch.baddbmm(params[f"{name}.2.bias"][:, None], h.relu(),
-                                 params[f"{name}.2.weight"].transpose(1, 2))
-
-        if self.dueling:
-            return self._aggregate(mlp("value"), mlp("advantage"))
-        return self._aggregate(None, mlp("out"))
-
-
-# ----------------------------------------------------------------------------- optimiser
-class StackedOptimizer:
-    """Adam or RMSprop over stacked tensors, with a step count per seed and a seed mask.
-
-    Both are elementwise, so over a stacked tensor they are S independent optimisers (the
-    formulas below are torch's ``_single_tensor_adam``/``_single_tensor_rmsprop``, defaults of
-    :class:`dpnlab.agents.dqn.Agent`). What torch's optimisers cannot do is skip a seed: their
-    step count is one per tensor. Here each seed has its own count (Adam's bias correction)
-    and ``active`` leaves stopped seeds' parameters and state bit-identical.
-
-    The usual case — Adam, the stepping seeds all at the same count — goes through torch's
-    fused Adam kernel over the stacked tensors (one pass instead of ~9 elementwise ones over
-    S × 1.7–3.3 M parameters: at batch 32 the optimiser is a large part of a step, see
-    :func:`dpnlab.agents.dqn.make_adam`); the formulas below are the fallback and the masked path.
-    """
-
-    def __init__(self, params: Params, n_seeds: int, kind: str, lr: float,
-                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
-                 alpha: float = 0.95, rms_eps: float = 0.01):
-        if kind not in ("adam", "rmsprop"):
-            raise ValueError(f"optimizer: must be adam or rmsprop, got {kind!r}")
-        self.params, self.n_seeds, self.kind, self.lr = params, n_seeds, kind, float(lr)
-        self.betas, self.eps, self.alpha, self.rms_eps = betas, eps, alpha, rms_eps
-        self.steps = [0] * n_seeds
-        # the same rule as the single-seed agents' make_adam: torch has fused Adam kernels for these
-        self.fused = kind == "adam" and next(iter(params.values())).device.type in ("cpu", "cuda")
-        names = ("exp_avg", "exp_avg_sq") if kind == "adam" else ("square_avg",)
-        self.state: dict[str, Params] = {k: {n: torch.zeros_like(p, memory_format=torch.preserve_format)
-                                             for n, p in params.items()} for k in names}
-
-    @torch.no_grad()
-    def step(self, grads: Sequence[Tensor], active: Sequence[bool]) -> None:
-        """One step for the seeds with ``active[s]``; the others' parameters and state stay put."""
-        every = all(active)
-        for s, on in enumerate(active):
-            self.steps[s] += int(on)
-        counts = {k for k, on in zip(self.steps, active) if on}
-        if self.fused and len(counts) == 1:
-            self._fused_adam(grads, counts.pop(), active)
-            return
-        first = next(iter(self.params.values()))
-        scalars: tuple[Tensor, ...] = ()
-        if self.kind == "adam":   # per-seed bias corrections, in double as torch computes them in Python
-            b1, b2 = self.betas
-            steps = [max(k, 1) for k in self.steps]          # a seed at step 0 is masked anyway
-            scalars = (torch.tensor([-self.lr / (1 - b1 ** k) for k in steps], dtype=first.dtype, device=first.device),
-                       torch.tensor([(1 - b2 ** k) ** 0.5 for k in steps], dtype=first.dtype, device=first.device))
-        on_t = None if every else torch.tensor(list(active), device=first.device)
-        for (name, p), g in zip(self.params.items(), grads):
-            shape = (-1, *([1] * (p.dim() - 1)))
-            mask = None if on_t is None else on_t.view(shape)
-            if self.kind == "adam":
-                self._adam(name, p, g, mask, scalars[0].view(shape), scalars[1].view(shape))
-            else:
-                self._rmsprop(name, p, g, mask)
-
-    def _fused_adam(self, grads: Sequence[Tensor], count: int, active: Sequence[bool]) -> None:
-        """torch's fused Adam over every stacked tensor, the active seeds all at step ``count``;
-        stopped seeds' slices are put back after it, so an active seed's numbers are the same
-        whichever others are stopped (bit-identical: the seed-isolation test)."""
-        from torch.optim.adam import adam
-        params = list(self.params.values())
-        m, v = [self.state["exp_avg"][n] for n in self.params], [self.state["exp_avg_sq"][n] for n in self.params]
-        stopped = [s for s, on in enumerate(active) if not on]
-        kept = [(t, t[stopped].clone()) for t in (*params, *m, *v)] if stopped else []
-        b1, b2 = self.betas
-        adam(params, [g.contiguous() for g in grads], m, v, [],
-             [torch.tensor(float(count - 1), device=p.device) for p in params],   # the kernel adds the step
-             fused=True, amsgrad=False, beta1=b1, beta2=b2, lr=self.lr, weight_decay=0.0, eps=self.eps,
-             maximize=False)
-        for t, old in kept:
-            t[stopped] = old
-
-    def _adam(self, name: str, p: Tensor, g: Tensor, mask: Tensor | None, neg_step_size: Tensor,
-              bc2_sqrt: Tensor) -> None:
-        b1, b2 = self.betas
-        m, v = self.state["exp_avg"][name], self.state["exp_avg_sq"][name]
-        if mask is None:   # every seed steps: in place, torch's own sequence of operations
-            m.lerp_(g, 1 - b1)
-            v.mul_(b2).addcmul_(g, g, value=1 - b2)
-            p.add_(m.mul(neg_step_size).div_((v.sqrt() / bc2_sqrt).add_(self.eps)))
-            return
-        m_new = m.lerp(g, 1 - b1)
-        v_new = v.mul(b2).addcmul_(g, g, value=1 - b2)
-        p_new = p.add(m_new.mul(neg_step_size).div_((v_new.sqrt() / bc2_sqrt).add_(self.eps)))
-        for dst, new in ((m, m_new), (v, v_new), (p, p_new)):
-            dst.copy_(torch.where(mask, new, dst))
-
-    def _rmsprop(self, name: str, p: Tensor, g: Tensor, mask: Tensor | None) -> None:
-        sq = self.state["square_avg"][name]
-        if mask is None:
-            sq.mul_(self.alpha).addcmul_(g, g, value=1 - self.alpha)
-            p.addcdiv_(g, sq.sqrt().add_(self.rms_eps), value=-self.lr)
-            return
-        sq_new = sq.mul(self.alpha).addcmul_(g, g, value=1 - self.alpha)
-        p_new = p.addcdiv(g, sq_new.sqrt().add_(self.rms_eps), value=-self.lr)
-        for dst, new in ((sq, sq_new), (p, p_new)):
-            dst.copy_(torch.where(mask, new, dst))
 
 
 # ----------------------------------------------------------------------------- the group

@@ -19,7 +19,9 @@ from dpnlab.agents import agent_class, dqn
 from dpnlab.config import validate
 from dpnlab.memory import Memory
 from dpnlab.nets import ImageNet
-from dpnlab.stacked import StackedAgents, StackedForward, StackedOptimizer
+from dpnlab.stacked import StackedAgents
+from dpnlab.stacked_forward import StackedForward
+from dpnlab.stacked_optim import StackedOptimizer
 
 SMALL_OBS = (36, 36, 1)     # as tests/test_agents.py: the smallest image the Nature torso takes
 N_ACTIONS = 6
