@@ -6,7 +6,9 @@
 # (seed 0) and 29 min (seeds 1-2 as a group), supervised + random 15 min (seed 0) on the faster
 # machine (2026-12-15); Dueling DQN without demos, seeds 0-2 as a group, 75 min on the slower Xeon
 # @ 2.00 GHz (2026-12-17, other work beside it); there also DDPN+demo 132 min for seed 1 (one core),
-# random 83 min and supervised 72 min for seeds 0-2 as a group (each with another run beside it).
+# random 83 min and supervised 72 min for seeds 0-2 as a group (each with another run beside it);
+# DDPN+demo 117 min (seed 0) and ~115 min (seed 2), Dueling DQN+demo 87 min for seeds 0-2 as a
+# group (2026-12-17, session 9, each beside another run).
 # DDPN without demos: ≈ 2-4 h a seed there (estimate).
 defaults:
   - override /task: handkerchief
