@@ -1,78 +1,31 @@
-"""The paper's claims as data, and the rules that give each its verdict (issue 15 item 5).
+"""The paper's claims as data, and their evaluation over a summary's contexts (issue 15 item 5).
 
 A claim is one row of :data:`CLAIMS`: which figure, the lines it compares (``a`` against ``b``,
 each an (algo, init) pair, ``*`` = any), the summary statistic it is judged on (the paper's own
-metric for that figure), the rule, and the direction the paper reports. The rules are pure
-functions on the report's summary DataFrame (:func:`dpnlab.report_data.summarize` with the
-experiment as a group key), so they are tested without MLflow; :mod:`dpnlab.commands.claims`
-reads the store and writes ``claims.md`` / ``claims.csv``.
+metric for that figure), the rule, and the direction the paper reports. The rules
+(:mod:`dpnlab.claim_rules`) are pure functions on the report's summary DataFrame
+(:func:`dpnlab.report_data.summarize` with the experiment as a group key), so they are tested
+without MLflow; :mod:`dpnlab.commands.claims` reads the store and writes ``claims.md`` /
+``claims.csv``.
 
 Every claim is judged once per *context* found in the summary (by default: experiment, task,
 n_dof, variant, i.e. one budget), and a context counts only when it holds at least one line of
-``a`` and one of ``b``; a claim that no context fits gets one "not measured" row.
+``a`` and one of ``b``; a claim that no context fits gets one "not measured" row. A claim that
+names both halves of a split ("with and without demos": ``split=("init", ("demo", "none"))``)
+also gets a "not measured" row for each half an experiment lacks, so a verdict on one half never
+reads as the whole claim's.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
-
 import pandas as pd
 
+from dpnlab.claim_rules import CONTEXT, RULES, STATS, Claim, Line, Result, label, pick
 from dpnlab.report_data import without_u
 
-Line = tuple[str, str]                                 # (algo, init); "*" matches any
 DPNS: tuple[Line, ...] = (("ddpn", "none"), ("dpn", "none"))
 DQNS: tuple[Line, ...] = (("dueling_dqn", "none"), ("dqn", "none"))
-CONTEXT = ("experiment", "task", "n_dof", "variant")   # one budget of one experiment
 U_SCAN = ("task", "n_dof", "samples", "variant_but_u")  # the cells of a U scan, across experiments
-LARGE_ETA = 10.0                                       # "very large η" (the paper's grid ends at 20)
-ETA_RANGE = (0.01, 0.3)                                # "in a suitable range, i.e. [0.01, 0.3]"
-STATS = {"final_train": "train/avg_reward, final (at the common last iteration)",
-         "train_auc": "train/avg_reward, mean over iterations (area under the learning curve)",
-         "bellman": "bellman_error, mean over iterations 1-15"}
-BESIDE = ("final_train", "final_eval", "outcome_train", "success_train")   # shown, never judged on
-
-RULES_TEXT = {
-    "compare": "A vs B on the claim's statistic, per pair of lines (a in A, b in B): **above** when a's 95 % "
-               "interval lies wholly above b's (a.ci_low > b.ci_high), **below** when wholly below, **level** when "
-               "they overlap; **too few seeds** when a line has fewer than 2 finished seeds (no interval); "
-               "**diverged** when a line has no finished seed and diverged runs. One verdict for the claim when "
-               "every pair agrees, else **mixed** (the pairs listed). Lines at the task's paper η (1) only.",
-    "dof_trend": "gap(n) = mean of A's final means − mean of B's final means at n DOF, per budget "
-                 "(U, samples) across experiments; **grows** when the gap rises at every step to more DOF, "
-                 "**shrinks** when it falls at every step, **mixed** otherwise; **not measured** with fewer "
-                 "than 2 DOF values holding both A and B.",
-    "eta_trend": f"per algorithm, the η values in [{ETA_RANGE[0]}, {ETA_RANGE[1]}] with finished seeds, their "
-                 "mean train reward over iterations (learning speed): **increasing** when it rises at every step "
-                 "to a larger η, **decreasing** when it falls at every step, **mixed** otherwise; **not "
-                 "measured** with fewer than 2 such η.",
-    "by_u": "the `compare` rule at each U (epochs per target update) where A has lines at two U or more, "
-            "across experiments of one task, DOF, sample budget and otherwise equal config; B's lines at the "
-            "same U, and B's per-env-step lines (learn.epochs unused) at every U; of two rows of one line at "
-            "one U the one with more seeds. **<v> at every U** when every U with a decided verdict (above, "
-            "below, level, or mixed with the same relation for each pair of lines) has the same one, "
-            "**changes with U** otherwise, **too few seeds** with fewer than 2 decided U (the undecided U "
-            "are listed in the note).",
-    "diverges": f"per algorithm, share of diverged runs at the largest η ≥ {LARGE_ETA:g} in the store against the "
-                "share at η ≤ 1: **diverged** when the large-η share is above 0 and above the η ≤ 1 share, **no "
-                f"divergence** otherwise; **not measured** without a run at η ≥ {LARGE_ETA:g}.",
-}
-
-
-@dataclass(frozen=True)
-class Claim:
-    id: str
-    figure: str
-    text: str
-    task: str
-    a: tuple[Line, ...]
-    b: tuple[Line, ...] | None        # None: every other line of the context; (): none (trend rules)
-    stat: str                         # a key of STATS: the summary columns <stat>_mean/_ci_low/_ci_high
-    rule: str                         # a key of RULES
-    expect: str                       # the verdict that means the paper's claim holds
-    context: tuple[str, ...] = CONTEXT
-    eta: float | None = 1.0           # compare lines at this η (None: every η)
 
 
 CLAIMS: tuple[Claim, ...] = (
@@ -104,217 +57,11 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("demo_speeds_learning", "5, 9, 11", "demonstrations (init=demo) speed learning", "*",
           (("*", "demo"),), (("*", "none"),), "train_auc", "compare", "above", context=(*CONTEXT, "algo")),
     Claim("fig9_ddpn_above_ddqn", "9", "DDPN above DDQN on the handkerchief (with and without demos)", "handkerchief",
-          (("ddpn", "*"),), (("dueling_dqn", "*"),), "final_train", "compare", "above", context=(*CONTEXT, "init")),
+          (("ddpn", "*"),), (("dueling_dqn", "*"),), "final_train", "compare", "above", context=(*CONTEXT, "init"),
+          split=("init", ("demo", "none"))),
     Claim("fig11_only_ddpn_init_folds", "11", "only DDPN with init folds the t-shirt", "tshirt",
           (("ddpn", "demo"),), None, "final_train", "compare", "above"),
 )
-
-
-# ---------------------------------------------------------------------------------- helpers
-def _matches(row, line: Line) -> bool:
-    return line[0] in ("*", row["algo"]) and line[1] in ("*", row["init"])
-
-
-def _pick(rows: pd.DataFrame, lines: tuple[Line, ...] | None, exclude: pd.DataFrame | None = None) -> pd.DataFrame:
-    if lines is None:
-        return rows[~rows.index.isin(exclude.index)] if exclude is not None else rows
-    return rows[[any(_matches(r, ln) for ln in lines) for _, r in rows.iterrows()]]
-
-
-def label(r, with_u: bool = False) -> str:
-    """A summary row's line name (``algo``, ``+demo``, ``η=`` off the paper's 1); with ``with_u``
-    its U too, unless the line learns per env step (no U)."""
-    name = f"{r['algo']}+demo" if r["init"] == "demo" else str(r["algo"])
-    eta = r.get("eta")
-    name = name if eta is None or pd.isna(eta) or eta == 1.0 else f"{name} η={eta:g}"
-    u = r.get("epochs")
-    if with_u and not r.get("per_step") and u is not None and not pd.isna(u):
-        name = f"{name} U={u:g}"
-    return name
-
-
-def _num(v, fmt: str = "+.3f") -> str:
-    return "n/a" if v is None or pd.isna(v) else format(float(v), fmt)
-
-
-def stat_text(r, stat: str, with_u: bool = False) -> str:
-    ci = "" if pd.isna(r.get(f"{stat}_ci_low")) else f" [{_num(r[f'{stat}_ci_low'])}, {_num(r[f'{stat}_ci_high'])}]"
-    return f"{label(r, with_u)} {_num(r.get(f'{stat}_mean'))}{ci}"
-
-
-def beside_text(rows: pd.DataFrame, stat: str, with_u: bool = False) -> str:
-    out = []
-    for _, r in rows.iterrows():
-        parts = []
-        for s in BESIDE:
-            if s == stat:
-                continue
-            name = {"final_train": "train", "final_eval": "eval",
-                    "outcome_train": f"train {r.get('outcome', 'outcome')}", "success_train": "train success"}[s]
-            parts.append(f"{name} {_num(r.get(f'{s}_mean'), '.3g')}")
-        out.append(f"{label(r, with_u)}: {', '.join(parts)}")
-    return "; ".join(out)
-
-
-def _diverged_note(rows: pd.DataFrame) -> str:
-    return "; ".join(f"{label(r)}: {int(r['diverged'])} of {int(r['runs'])} runs diverged"
-                     for _, r in rows.iterrows() if r.get("diverged", 0))
-
-
-def relation(a, b, stat: str) -> str:
-    """The pairwise rule (see RULES_TEXT['compare']) on two summary rows."""
-    for r in (a, b):
-        if r["seeds"] == 0 and r.get("diverged", 0):
-            return "diverged"
-    if a["seeds"] < 2 or b["seeds"] < 2:
-        return "too few seeds"
-    alo, ahi, blo, bhi = (a[f"{stat}_ci_low"], a[f"{stat}_ci_high"], b[f"{stat}_ci_low"], b[f"{stat}_ci_high"])
-    if any(pd.isna(v) for v in (alo, ahi, blo, bhi)):
-        return "not measured"
-    if alo > bhi:
-        return "above"
-    if ahi < blo:
-        return "below"
-    return "level"
-
-
-@dataclass
-class Result:
-    verdict: str
-    numbers: str = ""
-    beside: str = ""
-    note: str = ""
-    used: pd.DataFrame | None = None
-
-
-# ---------------------------------------------------------------------------------- rules
-def rule_compare(rows: pd.DataFrame, claim: Claim) -> Result | None:
-    if claim.eta is not None:
-        rows = rows[rows["eta"] == claim.eta]
-    a = _pick(rows, claim.a)
-    b = _pick(rows, claim.b, exclude=a)
-    if not len(a) or not len(b):
-        return None
-    pairs = {(label(ra), label(rb)): relation(ra, rb, claim.stat) for _, ra in a.iterrows() for _, rb in b.iterrows()}
-    found = set(pairs.values())
-    verdict = found.pop() if len(found) == 1 else "mixed"
-    used = pd.concat([a, b])
-    note = [] if verdict != "mixed" else ["; ".join(f"{x} {v} {y}" for (x, y), v in pairs.items())]
-    note += [n for n in (_diverged_note(used),) if n]
-    return Result(verdict, "; ".join(stat_text(r, claim.stat) for _, r in used.iterrows()),
-                  beside_text(used, claim.stat), " | ".join(note), used)
-
-
-def _one_per_line(rows: pd.DataFrame) -> pd.DataFrame:
-    """Of several rows of one line (one config run in two experiments), the one with most seeds."""
-    return rows.sort_values("seeds", ascending=False, kind="stable").drop_duplicates(["algo", "init", "eta"])
-
-
-DECIDED = ("above", "below", "level", "mixed")
-
-
-def rule_by_u(rows: pd.DataFrame, claim: Claim) -> Result | None:
-    """:func:`rule_compare` at each U of a scan (see RULES_TEXT['by_u'])."""
-    if claim.eta is not None:
-        rows = rows[rows["eta"] == claim.eta]
-    a_all = _pick(rows, claim.a)
-    b_all = _pick(rows, claim.b, exclude=a_all)
-    us = sorted({float(u) for u in a_all["epochs"].dropna()}) if len(a_all) else []
-    if len(us) < 2 or not len(b_all):
-        return None
-    free_mask = b_all["per_step"].fillna(False).astype(bool) if "per_step" in b_all else pd.Series(False, b_all.index)
-    free = _one_per_line(b_all[free_mask])
-    cells, used = [], [free]
-    for u in us:
-        a = _one_per_line(a_all[a_all["epochs"] == u])
-        b_u = _one_per_line(b_all[~free_mask & (b_all["epochs"] == u)])
-        b = pd.concat([b_u, free])
-        if not len(a) or not len(b):
-            continue
-        pairs = tuple((label(ra), label(rb), relation(ra, rb, claim.stat)) for _, ra in a.iterrows()
-                      for _, rb in b.iterrows())
-        found = {rel for *_, rel in pairs}
-        cells.append((u, found.pop() if len(found) == 1 else "mixed", pairs, pd.concat([a, b_u])))
-        used += [a, b_u]
-    if len(cells) < 2:
-        return None
-    decided = [(v, pairs) for _, v, pairs, _ in cells if v in DECIDED]
-    if len(decided) < 2:
-        verdict = "too few seeds"
-    else:   # "the same" is the same relation for every pair of lines (a mixed U: the same mix)
-        verdict = f"{decided[0][0]} at every U" if len({p for _, p in decided}) == 1 else "changes with U"
-    mix = lambda v, pairs: v if v != "mixed" else "mixed: " + ", ".join(f"{x} {r} {y}" for x, y, r in pairs)
-    numbers = [f"U={u:g}: {mix(v, pairs)} ({'; '.join(stat_text(r, claim.stat, True) for _, r in g.iterrows())})"
-               for u, v, pairs, g in cells]
-    if len(free):
-        numbers.append(f"per env step, every U: {'; '.join(stat_text(r, claim.stat) for _, r in free.iterrows())}")
-    all_used = pd.concat(used)
-    note = [f"U={u:g} {v}, left out" for u, v, _, _ in cells if v not in DECIDED]
-    note += [n for n in (_diverged_note(all_used),) if n]
-    return Result(verdict, "; ".join(numbers), beside_text(all_used, claim.stat, True), " | ".join(note), all_used)
-
-
-def _steps(values: list[float]) -> str:
-    ups = [y > x for x, y in zip(values, values[1:])]
-    downs = [y < x for x, y in zip(values, values[1:])]
-    return "rises" if all(ups) else "falls" if all(downs) else "mixed"
-
-
-def rule_dof_trend(rows: pd.DataFrame, claim: Claim) -> Result | None:
-    rows = rows[rows["eta"] == claim.eta] if claim.eta is not None else rows
-    gaps, used = [], []
-    for n_dof, g in rows.groupby("n_dof", sort=True):
-        a, b = _pick(g, claim.a), _pick(g, claim.b)
-        ma, mb = a[f"{claim.stat}_mean"].dropna(), b[f"{claim.stat}_mean"].dropna()
-        if len(ma) and len(mb):
-            exps = ", ".join(sorted(set(g["experiment"].astype(str)))) if "experiment" in g else ""
-            gaps.append((int(n_dof), float(ma.mean() - mb.mean()), exps))
-            used.append(pd.concat([a, b]))
-    if not used:
-        return None
-    numbers = "; ".join(f"{n} DOF: gap {_num(v)} ({e})" for n, v, e in gaps)
-    if len(gaps) < 2:
-        return Result("not measured", numbers, note="one DOF only", used=pd.concat(used))
-    trend = _steps([v for _, v, _ in gaps])
-    verdict = {"rises": "grows", "falls": "shrinks"}.get(trend, "mixed")
-    all_used = pd.concat(used)
-    return Result(verdict, numbers, beside_text(all_used, claim.stat), _diverged_note(all_used), all_used)
-
-
-def rule_eta_trend(rows: pd.DataFrame, claim: Claim) -> Result | None:
-    a = _pick(rows, claim.a)
-    if a["eta"].nunique() < 2:   # a context of one η is no η experiment
-        return None
-    inside = a[(a["eta"] >= ETA_RANGE[0]) & (a["eta"] <= ETA_RANGE[1]) & (a["seeds"] > 0)].sort_values("eta")
-    numbers = "; ".join(f"η={r['eta']:g}: {_num(r[f'{claim.stat}_mean'])} ({int(r['seeds'])} seeds)"
-                        for _, r in inside.iterrows())
-    if len(inside) < 2:
-        return Result("not measured", numbers, note=f"fewer than 2 η in [{ETA_RANGE[0]}, {ETA_RANGE[1]}]", used=a)
-    trend = _steps(inside[f"{claim.stat}_mean"].tolist())
-    verdict = {"rises": "increasing", "falls": "decreasing"}.get(trend, "mixed")
-    return Result(verdict, numbers, beside_text(inside, claim.stat), _diverged_note(inside), inside)
-
-
-def rule_diverges(rows: pd.DataFrame, claim: Claim) -> Result | None:
-    a = _pick(rows, claim.a)
-    if a["eta"].nunique() < 2:
-        return None
-    share = lambda g: (int(g["diverged"].sum()), int(g["runs"].sum()))
-    large = a[a["eta"] >= LARGE_ETA]
-    small = a[a["eta"] <= 1.0]
-    ds, ns = share(small)
-    if not len(large):
-        return Result("not measured", f"η ≤ 1: {ds}/{ns} diverged", note=f"no run at η ≥ {LARGE_ETA:g}", used=a)
-    top = large[large["eta"] == large["eta"].max()]
-    dl, nl = share(top)
-    verdict = "diverged" if dl > 0 and dl / nl > (ds / ns if ns else 0.0) else "no divergence"
-    numbers = f"η={top['eta'].iloc[0]:g}: {dl}/{nl} diverged; η ≤ 1: {ds}/{ns} diverged"
-    return Result(verdict, numbers, beside_text(top, claim.stat), "", pd.concat([top, small]))
-
-
-RULES: dict[str, Callable[[pd.DataFrame, Claim], Result | None]] = {
-    "compare": rule_compare, "dof_trend": rule_dof_trend, "eta_trend": rule_eta_trend, "diverges": rule_diverges,
-    "by_u": rule_by_u}
 
 
 # ---------------------------------------------------------------------------------- evaluation
@@ -355,6 +102,7 @@ def evaluate(summary: pd.DataFrame, claims: tuple[Claim, ...] = CLAIMS) -> pd.Da
             ctx = dict(zip(keys, key if isinstance(key, tuple) else (key,)))
             used = res.used if res.used is not None else g
             out.append(_row(claim, res, ctx, used))
+        out += _missing_halves(claim, rows, keys, [r for r in out if r["claim"] == claim.id])
         if not found:
             why = "no experiment of the selection holds these lines" + (
                 " at two η or more" if claim.rule in ("eta_trend", "diverges") else "")
@@ -362,9 +110,41 @@ def evaluate(summary: pd.DataFrame, claims: tuple[Claim, ...] = CLAIMS) -> pd.Da
     return pd.DataFrame(out)
 
 
+def _missing_halves(claim: Claim, rows: pd.DataFrame, keys: list[str], done: list[dict]) -> list[dict]:
+    """"not measured" rows for the halves of ``claim.split`` that an experiment with a verdict on
+    another half lacks: the lines it holds of that half are shown, and the note names the side
+    (``a`` or ``b``) that has none."""
+    if claim.split is None or claim.split[0] not in keys or not done:
+        return []
+    key, values = claim.split
+    base = [k for k in keys if k != key]
+    judged = {tuple(str(r.get(k, "")) for k in ("experiment", "task")) for r in done}
+    out = []
+    for bkey, g in rows.groupby(base, dropna=False, sort=True):
+        ctx = dict(zip(base, bkey if isinstance(bkey, tuple) else (bkey,)))
+        if (str(ctx.get("experiment", "")), str(ctx.get("task", ""))) not in judged:
+            continue
+        for v in values:
+            half = g[g[key] == v]
+            if claim.eta is not None:
+                half = half[half["eta"] == claim.eta]
+            a = pick(half, claim.a)
+            b = pick(half, claim.b, exclude=a)
+            if len(a) and len(b):
+                continue
+            suffix = "+demo" if v == "demo" else ""
+            lacking = [", ".join(algo + suffix for algo, _ in ls) for ls, got in ((claim.a, a), (claim.b or (), b))
+                       if not len(got) and ls]
+            note = f"no {' and no '.join(lacking)} line ({key}={v}): this half of the claim is not run"
+            used = pd.concat([a, b])
+            out.append(_row(claim, Result("not measured", note=note, used=used), ctx | {key: v}, used))
+    return out
+
+
 def _row(claim: Claim, res: Result, ctx: dict, used: pd.DataFrame | None) -> dict:
     used = used if used is not None else pd.DataFrame()
     exps = sorted(set(used["experiment"].astype(str))) if "experiment" in used else []
+    exps = exps or ([str(ctx["experiment"])] if ctx.get("experiment") else [])
     n_dof = ctx.get("n_dof")
     return {"claim": claim.id, "figure": claim.figure, "text": claim.text, "metric": STATS[claim.stat],
             "rule": claim.rule, "experiment": ", ".join(exps) or "—",

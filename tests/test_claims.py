@@ -17,7 +17,7 @@ from conftest import error_lines, run_cli
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
-from dpnlab import claims
+from dpnlab import claim_rules, claims
 from dpnlab.commands import claims as claims_cmd
 from dpnlab.commands import import_runs
 from dpnlab.report_data import GROUP, prepare, summarize
@@ -145,6 +145,30 @@ def test_dof_trend_bellman_demo_and_cloth_claims():
     assert "train fold_stage n/a" in shirt["beside"]
 
 
+def test_a_split_claim_names_the_half_it_lacks():
+    """fig9's claim is "with and without demos": a verdict on the demo pair alone must not read
+    as the claim's, so the half without demos gets its own "not measured" row."""
+    cloth = {"task": "handkerchief", "n_dof": None, "experiment": "fig9_handkerchief"}
+    t = _verdicts([cloth | {"algo": "ddpn", "init": "demo", "finals": HIGH},
+                   cloth | {"algo": "dueling_dqn", "init": "demo", "finals": LOW},
+                   cloth | {"algo": "dueling_dqn", "finals": [-0.5, -0.52, -0.51]}])
+    rows = t[t["claim"] == "fig9_ddpn_above_ddqn"]
+    assert len(rows) == 2
+    demo = rows[rows["verdict"] != "not measured"].iloc[0]
+    assert (demo["verdict"], demo["seeds"]) == ("above", "ddpn+demo 3, dueling_dqn+demo 3")
+    none = rows[rows["verdict"] == "not measured"].iloc[0]
+    assert (none["experiment"], none["seeds"], none["agrees"]) == ("fig9_handkerchief", "dueling_dqn 3", "—")
+    assert none["note"] == "no ddpn line (init=none): this half of the claim is not run"
+    both = _verdicts([cloth | {"algo": a, "init": i, "finals": f} for a, f in (("ddpn", HIGH), ("dueling_dqn", LOW))
+                      for i in ("demo", "none")])
+    assert list(both[both["claim"] == "fig9_ddpn_above_ddqn"]["verdict"]) == ["above", "above"]
+    only_demo = _verdicts([cloth | {"algo": "ddpn", "init": "demo", "finals": HIGH},
+                           cloth | {"algo": "dueling_dqn", "init": "demo", "finals": LOW}])
+    none = _one(only_demo, "fig9_ddpn_above_ddqn", verdict="not measured")
+    assert (none["seeds"], none["note"]) == ("—", "no ddpn and no dueling_dqn line (init=none): this half of the "
+                                                   "claim is not run")
+
+
 def test_u_scan_one_verdict_per_u_across_experiments():
     """A U scan split over three experiments (U=3 in fig5_cpu, 10 in fig5_uscan, 80 in fig5_u80):
     the by_u claims compare the lines at each U, the per-env-step DQNs (which never read U) at
@@ -228,7 +252,7 @@ def test_command_one_row_per_claim_and_experiment(store, tmp_path, monkeypatch, 
     assert rows.loc["fig5", "variant"] == "learn.epochs=80"
     assert set(csv["claim"]) == {c.id for c in claims.CLAIMS}
     md = (out / "claims.md").read_text()
-    for text in claims.RULES_TEXT.values():
+    for text in claim_rules.RULES_TEXT.values():
         assert text in md                                        # every rule stated in the file
     verdicts = [ln for ln in md.splitlines() if ln.startswith("| fig5_dpn_above_dqn ") and "fig5_cpu" in ln]
     assert len(verdicts) == 1 and "| above " in verdicts[0] and "| yes " in verdicts[0]

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from dpnlab import archive, claims, console, report
+from dpnlab import archive, claim_rules, claims, console, report
 from dpnlab.config import ConfigError
 from dpnlab.report_data import GROUP, summarize
 from dpnlab.tracking import runs_root
@@ -44,12 +44,12 @@ def markdown(table: pd.DataFrame, selection: dict[str, str]) -> str:
              "direction, no when it is the opposite, undecided otherwise (level, mixed, too few seeds)",
              "- `beside`: the greedy eval and the outcome metrics, shown and never used for the verdict", "",
              "## Rules", ""]
-    head += [f"- `{k}`: {v}" for k, v in claims.RULES_TEXT.items()]
+    head += [f"- `{k}`: {v}" for k, v in claim_rules.RULES_TEXT.items()]
     head += ["", "## Claims", "", "| claim | figure | claim (paper) | lines A | lines B | metric | rule | holds when |",
              "|---|---|---|---|---|---|---|---|"]
     fmt = lambda lines: "every other line" if lines is None else "—" if not lines else ", ".join(
         f"{a}+demo" if i == "demo" else (a if i == "none" else f"{a} (init {i})") for a, i in lines)
-    head += [f"| {c.id} | {c.figure} | {c.text} | {fmt(c.a)} | {fmt(c.b)} | {claims.STATS[c.stat]} | {c.rule} | "
+    head += [f"| {c.id} | {c.figure} | {c.text} | {fmt(c.a)} | {fmt(c.b)} | {claim_rules.STATS[c.stat]} | {c.rule} | "
              f"{c.expect} |" for c in claims.CLAIMS]
     cols = ["claim", "experiment", "n_dof", "variant", "budget", "seeds", "verdict", "agrees", "numbers", "beside",
             "note"]

@@ -1,0 +1,275 @@
+"""The rules that give a claim of :mod:`dpnlab.claims` its verdict, and the claim's shape.
+
+Each rule is a pure function of one *context* of the report's summary DataFrame
+(:func:`dpnlab.report_data.summarize`: one row per line, with ``<stat>_mean/_ci_low/_ci_high``
+and ``seeds``) and a :class:`Claim`; it returns a :class:`Result`, or ``None`` when the context
+holds no pair it can judge. Kept apart from the table of claims so that the paper's claims read
+as data and the rules are tested on hand-made summaries (``tests/test_claims.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import pandas as pd
+
+Line = tuple[str, str]                                 # (algo, init); "*" matches any
+CONTEXT = ("experiment", "task", "n_dof", "variant")   # one budget of one experiment
+LARGE_ETA = 10.0                                       # "very large η" (the paper's grid ends at 20)
+ETA_RANGE = (0.01, 0.3)                                # "in a suitable range, i.e. [0.01, 0.3]"
+STATS = {"final_train": "train/avg_reward, final (at the common last iteration)",
+         "train_auc": "train/avg_reward, mean over iterations (area under the learning curve)",
+         "bellman": "bellman_error, mean over iterations 1-15"}
+BESIDE = ("final_train", "final_eval", "outcome_train", "success_train")   # shown, never judged on
+
+RULES_TEXT = {
+    "compare": "A vs B on the claim's statistic, per pair of lines (a in A, b in B): **above** when a's 95 % "
+               "interval lies wholly above b's (a.ci_low > b.ci_high), **below** when wholly below, **level** when "
+               "they overlap; **too few seeds** when a line has fewer than 2 finished seeds (no interval); "
+               "**diverged** when a line has no finished seed and diverged runs. One verdict for the claim when "
+               "every pair agrees, else **mixed** (the pairs listed). Lines at the task's paper η (1) only. A claim "
+               "on both halves of a split (Fig. 9: with and without demos) also gets a **not measured** row for each "
+               "half an experiment with a verdict lacks, naming the missing line.",
+    "dof_trend": "gap(n) = mean of A's final means − mean of B's final means at n DOF, per budget "
+                 "(U, samples) across experiments; **grows** when the gap rises at every step to more DOF, "
+                 "**shrinks** when it falls at every step, **mixed** otherwise; **not measured** with fewer "
+                 "than 2 DOF values holding both A and B.",
+    "eta_trend": f"per algorithm, the η values in [{ETA_RANGE[0]}, {ETA_RANGE[1]}] with finished seeds, their "
+                 "mean train reward over iterations (learning speed): **increasing** when it rises at every step "
+                 "to a larger η, **decreasing** when it falls at every step, **mixed** otherwise; **not "
+                 "measured** with fewer than 2 such η.",
+    "by_u": "the `compare` rule at each U (epochs per target update) where A has lines at two U or more, "
+            "across experiments of one task, DOF, sample budget and otherwise equal config; B's lines at the "
+            "same U, and B's per-env-step lines (learn.epochs unused) at every U; of two rows of one line at "
+            "one U the one with more seeds. **<v> at every U** when every U with a decided verdict (above, "
+            "below, level, or mixed with the same relation for each pair of lines) has the same one, "
+            "**changes with U** otherwise, **too few seeds** with fewer than 2 decided U (the undecided U "
+            "are listed in the note).",
+    "diverges": f"per algorithm, share of diverged runs at the largest η ≥ {LARGE_ETA:g} in the store against the "
+                "share at η ≤ 1: **diverged** when the large-η share is above 0 and above the η ≤ 1 share, **no "
+                f"divergence** otherwise; **not measured** without a run at η ≥ {LARGE_ETA:g}.",
+}
+
+
+@dataclass(frozen=True)
+class Claim:
+    id: str
+    figure: str
+    text: str
+    task: str
+    a: tuple[Line, ...]
+    b: tuple[Line, ...] | None        # None: every other line of the context; (): none (trend rules)
+    stat: str                         # a key of STATS: the summary columns <stat>_mean/_ci_low/_ci_high
+    rule: str                         # a key of RULES
+    expect: str                       # the verdict that means the paper's claim holds
+    context: tuple[str, ...] = CONTEXT
+    eta: float | None = 1.0           # compare lines at this η (None: every η)
+    split: tuple[str, tuple[str, ...]] | None = None   # a context key and the values the claim speaks of
+
+
+# ---------------------------------------------------------------------------------- helpers
+def _matches(row, line: Line) -> bool:
+    return line[0] in ("*", row["algo"]) and line[1] in ("*", row["init"])
+
+
+def pick(rows: pd.DataFrame, lines: tuple[Line, ...] | None, exclude: pd.DataFrame | None = None) -> pd.DataFrame:
+    if lines is None:
+        return rows[~rows.index.isin(exclude.index)] if exclude is not None else rows
+    return rows[[any(_matches(r, ln) for ln in lines) for _, r in rows.iterrows()]]
+
+
+def label(r, with_u: bool = False) -> str:
+    """A summary row's line name (``algo``, ``+demo``, ``η=`` off the paper's 1); with ``with_u``
+    its U too, unless the line learns per env step (no U)."""
+    name = f"{r['algo']}+demo" if r["init"] == "demo" else str(r["algo"])
+    eta = r.get("eta")
+    name = name if eta is None or pd.isna(eta) or eta == 1.0 else f"{name} η={eta:g}"
+    u = r.get("epochs")
+    if with_u and not r.get("per_step") and u is not None and not pd.isna(u):
+        name = f"{name} U={u:g}"
+    return name
+
+
+def _num(v, fmt: str = "+.3f") -> str:
+    return "n/a" if v is None or pd.isna(v) else format(float(v), fmt)
+
+
+def stat_text(r, stat: str, with_u: bool = False) -> str:
+    ci = "" if pd.isna(r.get(f"{stat}_ci_low")) else f" [{_num(r[f'{stat}_ci_low'])}, {_num(r[f'{stat}_ci_high'])}]"
+    return f"{label(r, with_u)} {_num(r.get(f'{stat}_mean'))}{ci}"
+
+
+def beside_text(rows: pd.DataFrame, stat: str, with_u: bool = False) -> str:
+    out = []
+    for _, r in rows.iterrows():
+        parts = []
+        for s in BESIDE:
+            if s == stat:
+                continue
+            name = {"final_train": "train", "final_eval": "eval",
+                    "outcome_train": f"train {r.get('outcome', 'outcome')}", "success_train": "train success"}[s]
+            parts.append(f"{name} {_num(r.get(f'{s}_mean'), '.3g')}")
+        out.append(f"{label(r, with_u)}: {', '.join(parts)}")
+    return "; ".join(out)
+
+
+def _diverged_note(rows: pd.DataFrame) -> str:
+    return "; ".join(f"{label(r)}: {int(r['diverged'])} of {int(r['runs'])} runs diverged"
+                     for _, r in rows.iterrows() if r.get("diverged", 0))
+
+
+def relation(a, b, stat: str) -> str:
+    """The pairwise rule (see RULES_TEXT['compare']) on two summary rows."""
+    for r in (a, b):
+        if r["seeds"] == 0 and r.get("diverged", 0):
+            return "diverged"
+    if a["seeds"] < 2 or b["seeds"] < 2:
+        return "too few seeds"
+    alo, ahi, blo, bhi = (a[f"{stat}_ci_low"], a[f"{stat}_ci_high"], b[f"{stat}_ci_low"], b[f"{stat}_ci_high"])
+    if any(pd.isna(v) for v in (alo, ahi, blo, bhi)):
+        return "not measured"
+    if alo > bhi:
+        return "above"
+    if ahi < blo:
+        return "below"
+    return "level"
+
+
+@dataclass
+class Result:
+    verdict: str
+    numbers: str = ""
+    beside: str = ""
+    note: str = ""
+    used: pd.DataFrame | None = None
+
+
+# ---------------------------------------------------------------------------------- rules
+def rule_compare(rows: pd.DataFrame, claim: Claim) -> Result | None:
+    if claim.eta is not None:
+        rows = rows[rows["eta"] == claim.eta]
+    a = pick(rows, claim.a)
+    b = pick(rows, claim.b, exclude=a)
+    if not len(a) or not len(b):
+        return None
+    pairs = {(label(ra), label(rb)): relation(ra, rb, claim.stat) for _, ra in a.iterrows() for _, rb in b.iterrows()}
+    found = set(pairs.values())
+    verdict = found.pop() if len(found) == 1 else "mixed"
+    used = pd.concat([a, b])
+    note = [] if verdict != "mixed" else ["; ".join(f"{x} {v} {y}" for (x, y), v in pairs.items())]
+    note += [n for n in (_diverged_note(used),) if n]
+    return Result(verdict, "; ".join(stat_text(r, claim.stat) for _, r in used.iterrows()),
+                  beside_text(used, claim.stat), " | ".join(note), used)
+
+
+def _one_per_line(rows: pd.DataFrame) -> pd.DataFrame:
+    """Of several rows of one line (one config run in two experiments), the one with most seeds."""
+    return rows.sort_values("seeds", ascending=False, kind="stable").drop_duplicates(["algo", "init", "eta"])
+
+
+DECIDED = ("above", "below", "level", "mixed")
+
+
+def rule_by_u(rows: pd.DataFrame, claim: Claim) -> Result | None:
+    """:func:`rule_compare` at each U of a scan (see RULES_TEXT['by_u'])."""
+    if claim.eta is not None:
+        rows = rows[rows["eta"] == claim.eta]
+    a_all = pick(rows, claim.a)
+    b_all = pick(rows, claim.b, exclude=a_all)
+    us = sorted({float(u) for u in a_all["epochs"].dropna()}) if len(a_all) else []
+    if len(us) < 2 or not len(b_all):
+        return None
+    free_mask = b_all["per_step"].fillna(False).astype(bool) if "per_step" in b_all else pd.Series(False, b_all.index)
+    free = _one_per_line(b_all[free_mask])
+    cells, used = [], [free]
+    for u in us:
+        a = _one_per_line(a_all[a_all["epochs"] == u])
+        b_u = _one_per_line(b_all[~free_mask & (b_all["epochs"] == u)])
+        b = pd.concat([b_u, free])
+        if not len(a) or not len(b):
+            continue
+        pairs = tuple((label(ra), label(rb), relation(ra, rb, claim.stat)) for _, ra in a.iterrows()
+                      for _, rb in b.iterrows())
+        found = {rel for *_, rel in pairs}
+        cells.append((u, found.pop() if len(found) == 1 else "mixed", pairs, pd.concat([a, b_u])))
+        used += [a, b_u]
+    if len(cells) < 2:
+        return None
+    decided = [(v, pairs) for _, v, pairs, _ in cells if v in DECIDED]
+    if len(decided) < 2:
+        verdict = "too few seeds"
+    else:   # "the same" is the same relation for every pair of lines (a mixed U: the same mix)
+        verdict = f"{decided[0][0]} at every U" if len({p for _, p in decided}) == 1 else "changes with U"
+    mix = lambda v, pairs: v if v != "mixed" else "mixed: " + ", ".join(f"{x} {r} {y}" for x, y, r in pairs)
+    numbers = [f"U={u:g}: {mix(v, pairs)} ({'; '.join(stat_text(r, claim.stat, True) for _, r in g.iterrows())})"
+               for u, v, pairs, g in cells]
+    if len(free):
+        numbers.append(f"per env step, every U: {'; '.join(stat_text(r, claim.stat) for _, r in free.iterrows())}")
+    all_used = pd.concat(used)
+    note = [f"U={u:g} {v}, left out" for u, v, _, _ in cells if v not in DECIDED]
+    note += [n for n in (_diverged_note(all_used),) if n]
+    return Result(verdict, "; ".join(numbers), beside_text(all_used, claim.stat, True), " | ".join(note), all_used)
+
+
+def _steps(values: list[float]) -> str:
+    ups = [y > x for x, y in zip(values, values[1:])]
+    downs = [y < x for x, y in zip(values, values[1:])]
+    return "rises" if all(ups) else "falls" if all(downs) else "mixed"
+
+
+def rule_dof_trend(rows: pd.DataFrame, claim: Claim) -> Result | None:
+    rows = rows[rows["eta"] == claim.eta] if claim.eta is not None else rows
+    gaps, used = [], []
+    for n_dof, g in rows.groupby("n_dof", sort=True):
+        a, b = pick(g, claim.a), pick(g, claim.b)
+        ma, mb = a[f"{claim.stat}_mean"].dropna(), b[f"{claim.stat}_mean"].dropna()
+        if len(ma) and len(mb):
+            exps = ", ".join(sorted(set(g["experiment"].astype(str)))) if "experiment" in g else ""
+            gaps.append((int(n_dof), float(ma.mean() - mb.mean()), exps))
+            used.append(pd.concat([a, b]))
+    if not used:
+        return None
+    numbers = "; ".join(f"{n} DOF: gap {_num(v)} ({e})" for n, v, e in gaps)
+    if len(gaps) < 2:
+        return Result("not measured", numbers, note="one DOF only", used=pd.concat(used))
+    trend = _steps([v for _, v, _ in gaps])
+    verdict = {"rises": "grows", "falls": "shrinks"}.get(trend, "mixed")
+    all_used = pd.concat(used)
+    return Result(verdict, numbers, beside_text(all_used, claim.stat), _diverged_note(all_used), all_used)
+
+
+def rule_eta_trend(rows: pd.DataFrame, claim: Claim) -> Result | None:
+    a = pick(rows, claim.a)
+    if a["eta"].nunique() < 2:   # a context of one η is no η experiment
+        return None
+    inside = a[(a["eta"] >= ETA_RANGE[0]) & (a["eta"] <= ETA_RANGE[1]) & (a["seeds"] > 0)].sort_values("eta")
+    numbers = "; ".join(f"η={r['eta']:g}: {_num(r[f'{claim.stat}_mean'])} ({int(r['seeds'])} seeds)"
+                        for _, r in inside.iterrows())
+    if len(inside) < 2:
+        return Result("not measured", numbers, note=f"fewer than 2 η in [{ETA_RANGE[0]}, {ETA_RANGE[1]}]", used=a)
+    trend = _steps(inside[f"{claim.stat}_mean"].tolist())
+    verdict = {"rises": "increasing", "falls": "decreasing"}.get(trend, "mixed")
+    return Result(verdict, numbers, beside_text(inside, claim.stat), _diverged_note(inside), inside)
+
+
+def rule_diverges(rows: pd.DataFrame, claim: Claim) -> Result | None:
+    a = pick(rows, claim.a)
+    if a["eta"].nunique() < 2:
+        return None
+    share = lambda g: (int(g["diverged"].sum()), int(g["runs"].sum()))
+    large = a[a["eta"] >= LARGE_ETA]
+    small = a[a["eta"] <= 1.0]
+    ds, ns = share(small)
+    if not len(large):
+        return Result("not measured", f"η ≤ 1: {ds}/{ns} diverged", note=f"no run at η ≥ {LARGE_ETA:g}", used=a)
+    top = large[large["eta"] == large["eta"].max()]
+    dl, nl = share(top)
+    verdict = "diverged" if dl > 0 and dl / nl > (ds / ns if ns else 0.0) else "no divergence"
+    numbers = f"η={top['eta'].iloc[0]:g}: {dl}/{nl} diverged; η ≤ 1: {ds}/{ns} diverged"
+    return Result(verdict, numbers, beside_text(top, claim.stat), "", pd.concat([top, small]))
+
+
+RULES: dict[str, Callable[[pd.DataFrame, Claim], Result | None]] = {
+    "compare": rule_compare, "dof_trend": rule_dof_trend, "eta_trend": rule_eta_trend, "diverges": rule_diverges,
+    "by_u": rule_by_u}
