@@ -9,7 +9,8 @@
 # random 83 min and supervised 72 min for seeds 0-2 as a group (each with another run beside it);
 # DDPN+demo 117 min (seed 0) and ~115 min (seed 2), Dueling DQN+demo 87 min for seeds 0-2 as a
 # group (2026-12-17, session 9, each beside another run).
-# DDPN without demos: ≈ 2-4 h a seed there (estimate).
+# DDPN without demos (session 10): seed 2 99 min on one core; seeds 0-1 as a group with threads=2
+# (side by side) 158 min, 100 of them on one core while seed 2 ran beside it.
 defaults:
   - override /task: handkerchief
 tracking:
