@@ -79,6 +79,14 @@ def pick(rows: pd.DataFrame, lines: tuple[Line, ...] | None, exclude: pd.DataFra
     return rows[[any(_matches(r, ln) for ln in lines) for _, r in rows.iterrows()]]
 
 
+def sides(rows: pd.DataFrame, claim: Claim) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The claim's ``a`` and ``b`` lines among ``rows``, at the claim's η (``b=None``: every other line)."""
+    if claim.eta is not None:
+        rows = rows[rows["eta"] == claim.eta]
+    a = pick(rows, claim.a)
+    return a, pick(rows, claim.b, exclude=a)
+
+
 def label(r, with_u: bool = False) -> str:
     """A summary row's line name (``algo``, ``+demo``, ``η=`` off the paper's 1); with ``with_u``
     its U too, unless the line learns per env step (no U)."""
@@ -147,10 +155,7 @@ class Result:
 
 # ---------------------------------------------------------------------------------- rules
 def rule_compare(rows: pd.DataFrame, claim: Claim) -> Result | None:
-    if claim.eta is not None:
-        rows = rows[rows["eta"] == claim.eta]
-    a = pick(rows, claim.a)
-    b = pick(rows, claim.b, exclude=a)
+    a, b = sides(rows, claim)
     if not len(a) or not len(b):
         return None
     pairs = {(label(ra), label(rb)): relation(ra, rb, claim.stat) for _, ra in a.iterrows() for _, rb in b.iterrows()}
@@ -173,10 +178,7 @@ DECIDED = ("above", "below", "level", "mixed")
 
 def rule_by_u(rows: pd.DataFrame, claim: Claim) -> Result | None:
     """:func:`rule_compare` at each U of a scan (see RULES_TEXT['by_u'])."""
-    if claim.eta is not None:
-        rows = rows[rows["eta"] == claim.eta]
-    a_all = pick(rows, claim.a)
-    b_all = pick(rows, claim.b, exclude=a_all)
+    a_all, b_all = sides(rows, claim)
     us = sorted({float(u) for u in a_all["epochs"].dropna()}) if len(a_all) else []
     if len(us) < 2 or not len(b_all):
         return None

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import pandas as pd
 
-from dpnlab.claim_rules import CONTEXT, RULES, STATS, Claim, Line, Result, label, pick
+from dpnlab.claim_rules import CONTEXT, RULES, STATS, Claim, Line, Result, label, sides
 from dpnlab.report_data import without_u
 
 DPNS: tuple[Line, ...] = (("ddpn", "none"), ("dpn", "none"))
@@ -125,11 +125,7 @@ def _missing_halves(claim: Claim, rows: pd.DataFrame, keys: list[str], done: lis
         if (str(ctx.get("experiment", "")), str(ctx.get("task", ""))) not in judged:
             continue
         for v in values:
-            half = g[g[key] == v]
-            if claim.eta is not None:
-                half = half[half["eta"] == claim.eta]
-            a = pick(half, claim.a)
-            b = pick(half, claim.b, exclude=a)
+            a, b = sides(g[g[key] == v], claim)
             if len(a) and len(b):
                 continue
             suffix = "+demo" if v == "demo" else ""
