@@ -9,7 +9,8 @@
 # at once, DPN less; ≈ 2.5 h for the sweep on 2 cores. Measured again on 2026-12-17 on a slower
 # machine of this kind (Xeon @ 2.00 GHz, no AMX: ≈ 2.5x per step): DQN 7 min, Dueling DQN 9 min
 # (2-seed groups), DPN seed 0 124.5 min (flush from the start, a second run beside it), DPN
-# seed 1 diverged in iteration 12 after 96 min; there a DDPN seed is ≈ 2.5-3 h.
+# seed 1 diverged in iteration 12 after 96 min; a DDPN 2-seed group alone on the idle machine
+# (threads=2, the seeds side by side) 161 min (seed 0 diverged in iteration 13, seed 1 finished).
 defaults:
   - override /task: reacher
   - override /hydra/launcher: joblib
