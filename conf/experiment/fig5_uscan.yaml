@@ -22,7 +22,11 @@
 # faster machine: per seed DDPN ≈ 10, 29 min and DPN ≈ 8, 23 min at U = 10, 30. Measured
 # 2026-12-17 on the slower one (Xeon @ 2.00 GHz, no AMX; the test suite running beside it):
 #   dpnlab sweep experiment=fig5_uscan learn.epochs=10     (the U = 10 cell alone)
-# DPN 64 min, DDPN 78 min per 2-seed group job; U = 30 there ≈ 3x that (not run yet).
+# DPN 64 min, DDPN 78 min per 2-seed group job (the suite beside them most of the time).
+#   dpnlab sweep experiment=fig5_uscan learn.epochs=30     (the U = 30 cell alone)
+# measured 2026-12-17/18 on the same machine, nothing else running (stopped after iterations
+# 4-5 and resumed): DPN 88 min, DDPN 115 min per 2-seed group job (the seeds in turn on one
+# core; iterations 2-16 5.3-6.4 / 6.4-8.3 min each).
 defaults:
   - override /task: reacher
   - override /hydra/launcher: joblib
