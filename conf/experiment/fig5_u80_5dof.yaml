@@ -11,6 +11,7 @@
 # (2-seed groups), DPN seed 0 124.5 min (flush from the start, a second run beside it), DPN
 # seed 1 diverged in iteration 12 after 96 min; a DDPN 2-seed group alone on the idle machine
 # (threads=2, the seeds side by side) 161 min (seed 0 diverged in iteration 13, seed 1 finished).
+# DPN seed 2 (2026-12-18, one thread, a DDPN run beside it) diverged in iteration 8 after 53 min.
 defaults:
   - override /task: reacher
   - override /hydra/launcher: joblib
