@@ -123,8 +123,13 @@ def beside_text(rows: pd.DataFrame, stat: str, with_u: bool = False) -> str:
 
 
 def _diverged_note(rows: pd.DataFrame) -> str:
-    return "; ".join(f"{label(r)}: {int(r['diverged'])} of {int(r['runs'])} runs diverged"
-                     for _, r in rows.iterrows() if r.get("diverged", 0))
+    """"ddpn: 1 of 2 runs diverged": of the runs that have ended. A run still going has not
+    diverged yet, so it is named apart ("(1 still running)"), not counted among the M."""
+    def one(r) -> str:
+        going = int(r.get("running", 0) or 0)
+        return (f"{label(r)}: {int(r['diverged'])} of {int(r['runs']) - going} runs diverged"
+                + (f" ({going} still running)" if going else ""))
+    return "; ".join(one(r) for _, r in rows.iterrows() if r.get("diverged", 0))
 
 
 def relation(a, b, stat: str) -> str:

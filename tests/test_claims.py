@@ -27,7 +27,7 @@ STEPS = (150, 300, 450)
 
 def _frames(groups: list[dict]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """``groups``: dicts of algo, init, eta, n_dof, task, experiment, finals (one per seed: a
-    run whose train curve is final-0.2, final-0.1, final), diverged (runs), bellman (per seed)."""
+    run whose train curve is final-0.2, final-0.1, final), diverged and running (runs), bellman (per seed)."""
     runs, hist, k = [], [], 0
     for g in groups:
         base = {"task": g.get("task", "reacher"), "n_dof": g.get("n_dof", 5.0), "algo": g["algo"],
@@ -45,6 +45,10 @@ def _frames(groups: list[dict]) -> tuple[pd.DataFrame, pd.DataFrame]:
             rid, k = f"r{k}", k + 1
             runs.append(base | {"run_id": rid, "seed": float(100 + s), "state": "diverged"})
             hist.append((rid, "train/avg_reward", 150, -5.0))
+        for s in range(g.get("running", 0)):   # RUNNING: counted, never averaged
+            rid, k = f"r{k}", k + 1
+            runs.append(base | {"run_id": rid, "seed": float(200 + s), "state": "running"})
+            hist.append((rid, "train/avg_reward", 150, -1.0))
     return pd.DataFrame(runs), pd.DataFrame(hist, columns=["run_id", "key", "step", "value"])
 
 
@@ -109,6 +113,9 @@ def test_diverged_groups_and_large_eta():
     only = _verdicts([{"algo": "ddpn", "diverged": 2}, {"algo": "dqn", "finals": LOW}])
     r = _one(only, "fig5_dpn_above_dqn")
     assert (r["verdict"], r["agrees"], r["note"]) == ("diverged", "undecided", "ddpn: 2 of 2 runs diverged")
+    going = _verdicts([{"algo": "ddpn", "diverged": 1, "running": 1}, {"algo": "dqn", "finals": LOW}])
+    r = _one(going, "fig5_dpn_above_dqn")      # a run still going is not one that did not diverge
+    assert r["note"] == "ddpn: 1 of 1 runs diverged (1 still running)", r["note"]
     assert len(t[t["claim"] == "fig6_large_eta_diverges"]) == 1            # ddpn ran at one η: no row of its own
     no_big = _verdicts([{"algo": "dpn", "eta": e, "finals": [-1.0, -0.9]} for e in (0.1, 1.0)])
     assert (_one(no_big, "fig6_large_eta_diverges")["verdict"], _one(no_big, "fig6_large_eta_diverges")["note"]) == (
