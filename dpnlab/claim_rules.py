@@ -123,8 +123,8 @@ def beside_text(rows: pd.DataFrame, stat: str, with_u: bool = False) -> str:
 
 
 def _diverged_note(rows: pd.DataFrame) -> str:
-    """"ddpn: 1 of 2 runs diverged": of the runs that have ended. A run still going has not
-    diverged yet, so it is named apart ("(1 still running)"), not counted among the M."""
+    """The note "ddpn: 1 of 2 runs diverged", counted over the runs that have ended: a run still
+    going has not diverged yet, so it is named apart ("(1 still running)") rather than counted."""
     def one(r) -> str:
         going = int(r.get("running", 0) or 0)
         return (f"{label(r)}: {int(r['diverged'])} of {int(r['runs']) - going} runs diverged"
