@@ -126,7 +126,7 @@ def _diverged_note(rows: pd.DataFrame) -> str:
     """The note "ddpn: 1 of 2 runs diverged", counted over the runs that have ended: a run still
     going has not diverged yet, so it is named apart ("(1 still running)") rather than counted."""
     def one(r) -> str:
-        going = int(r.get("running", 0) or 0)
+        going = int(r.get("running", 0))
         return (f"{label(r)}: {int(r['diverged'])} of {int(r['runs']) - going} runs diverged"
                 + (f" ({going} still running)" if going else ""))
     return "; ".join(one(r) for _, r in rows.iterrows() if r.get("diverged", 0))

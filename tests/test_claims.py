@@ -41,14 +41,11 @@ def _frames(groups: list[dict]) -> tuple[pd.DataFrame, pd.DataFrame]:
             hist += [(rid, "eval/avg_reward", st, final + 0.5) for st in STEPS]
             if "bellman" in g:
                 hist += [(rid, "bellman_error", st, g["bellman"][s]) for st in STEPS]
-        for s in range(g.get("diverged", 0)):
-            rid, k = f"r{k}", k + 1
-            runs.append(base | {"run_id": rid, "seed": float(100 + s), "state": "diverged"})
-            hist.append((rid, "train/avg_reward", 150, -5.0))
-        for s in range(g.get("running", 0)):   # RUNNING: counted, never averaged
-            rid, k = f"r{k}", k + 1
-            runs.append(base | {"run_id": rid, "seed": float(200 + s), "state": "running"})
-            hist.append((rid, "train/avg_reward", 150, -1.0))
+        for state, first_seed, reward in (("diverged", 100, -5.0), ("running", 200, -1.0)):  # counted, never averaged
+            for s in range(g.get(state, 0)):
+                rid, k = f"r{k}", k + 1
+                runs.append(base | {"run_id": rid, "seed": float(first_seed + s), "state": state})
+                hist.append((rid, "train/avg_reward", 150, reward))
     return pd.DataFrame(runs), pd.DataFrame(hist, columns=["run_id", "key", "step", "value"])
 
 
