@@ -42,10 +42,12 @@ RULES_TEXT = {
     "by_u": "the `compare` rule at each U (epochs per target update) where A has lines at two U or more, "
             "across experiments of one task, DOF, sample budget and otherwise equal config; B's lines at the "
             "same U, and B's per-env-step lines (learn.epochs unused) at every U; of two rows of one line at "
-            "one U the one with more seeds. **<v> at every U** when every U with a decided verdict (above, "
-            "below, level, or mixed with the same relation for each pair of lines) has the same one, "
-            "**changes with U** otherwise, **too few seeds** with fewer than 2 decided U (the undecided U "
-            "are listed in the note).",
+            "one U the one with more seeds. A pair of lines is decided at a U when its relation there is "
+            "above, below or level; its undecided pairs (too few seeds, diverged, not measured) are left out "
+            "of that U and named. **<v> at every U** when every pair of lines has one relation at every U "
+            "where it is decided (v: that relation, or **mixed** when the pairs differ), **changes with U** "
+            "when a pair has two, **too few seeds** when no pair is decided at 2 U or more (the undecided "
+            "U are listed in the note).",
     "diverges": f"per algorithm, share of diverged runs at the largest η ≥ {LARGE_ETA:g} in the store against the "
                 "share at η ≤ 1: **diverged** when the large-η share is above 0 and above the η ≤ 1 share, **no "
                 f"divergence** otherwise; **not measured** without a run at η ≥ {LARGE_ETA:g}.",
@@ -178,11 +180,16 @@ def _one_per_line(rows: pd.DataFrame) -> pd.DataFrame:
     return rows.sort_values("seeds", ascending=False, kind="stable").drop_duplicates(["algo", "init", "eta"])
 
 
-DECIDED = ("above", "below", "level", "mixed")
+DECIDED = ("above", "below", "level")   # a pair's relation that says something; the rest are undecided
 
 
 def rule_by_u(rows: pd.DataFrame, claim: Claim) -> Result | None:
-    """:func:`rule_compare` at each U of a scan (see RULES_TEXT['by_u'])."""
+    """:func:`rule_compare` at each U of a scan (see RULES_TEXT['by_u']).
+
+    The scan's question is whether a pair of lines keeps its relation from one U to another, so it
+    is answered pair by pair, on the U where that pair is decided: a line with one finished seed at
+    one U leaves its own pairs out there, it does not make the whole U "mixed" (which would read
+    as a change with U that no two numbers show)."""
     a_all, b_all = sides(rows, claim)
     us = sorted({float(u) for u in a_all["epochs"].dropna()}) if len(a_all) else []
     if len(us) < 2 or not len(b_all):
@@ -198,23 +205,36 @@ def rule_by_u(rows: pd.DataFrame, claim: Claim) -> Result | None:
             continue
         pairs = tuple((label(ra), label(rb), relation(ra, rb, claim.stat)) for _, ra in a.iterrows()
                       for _, rb in b.iterrows())
-        found = {rel for *_, rel in pairs}
-        cells.append((u, found.pop() if len(found) == 1 else "mixed", pairs, pd.concat([a, b_u])))
+        known = tuple(p for p in pairs if p[2] in DECIDED)
+        left = tuple(p for p in pairs if p[2] not in DECIDED)
+        found = {rel for *_, rel in (known or pairs)}
+        cells.append((u, found.pop() if len(found) == 1 else "mixed", known, left, pd.concat([a, b_u])))
         used += [a, b_u]
     if len(cells) < 2:
         return None
-    decided = [(v, pairs) for _, v, pairs, _ in cells if v in DECIDED]
-    if len(decided) < 2:
+    seen: dict[tuple[str, str], list[str]] = {}   # a pair of lines -> its relation at each U it is decided
+    for _, _, known, _, _ in cells:
+        for x, y, rel in known:
+            seen.setdefault((x, y), []).append(rel)
+    if not seen or max(map(len, seen.values())) < 2:
         verdict = "too few seeds"
-    else:   # "the same" is the same relation for every pair of lines (a mixed U: the same mix)
-        verdict = f"{decided[0][0]} at every U" if len({p for _, p in decided}) == 1 else "changes with U"
-    mix = lambda v, pairs: v if v != "mixed" else "mixed: " + ", ".join(f"{x} {r} {y}" for x, y, r in pairs)
-    numbers = [f"U={u:g}: {mix(v, pairs)} ({'; '.join(stat_text(r, claim.stat, True) for _, r in g.iterrows())})"
-               for u, v, pairs, g in cells]
+    elif any(len(set(rels)) > 1 for rels in seen.values()):
+        verdict = "changes with U"
+    else:
+        rels = {rel for rels in seen.values() for rel in rels}
+        verdict = f"{rels.pop() if len(rels) == 1 else 'mixed'} at every U"
+    pair_text = lambda ps: ", ".join(f"{x} {r} {y}" for x, y, r in ps)
+
+    def cell_text(v: str, known: tuple, left: tuple) -> str:
+        text = "mixed: " + pair_text(known) if v == "mixed" and known else v
+        return text + (f"; left out: {pair_text(left)}" if known and left else "")
+    stats = lambda g: "; ".join(stat_text(r, claim.stat, True) for _, r in g.iterrows())
+    numbers = [f"U={u:g}: {cell_text(v, known, left)} ({stats(g)})" for u, v, known, left, g in cells]
     if len(free):
         numbers.append(f"per env step, every U: {'; '.join(stat_text(r, claim.stat) for _, r in free.iterrows())}")
     all_used = pd.concat(used)
-    note = [f"U={u:g} {v}, left out" for u, v, _, _ in cells if v not in DECIDED]
+    note = [f"U={u:g} {v}, left out" for u, v, known, _, _ in cells if not known]
+    note += [f"U={u:g} pairs left out: {pair_text(left)}" for u, _, known, left, _ in cells if known and left]
     note += [n for n in (_diverged_note(all_used),) if n]
     return Result(verdict, "; ".join(numbers), beside_text(all_used, claim.stat, True), " | ".join(note), all_used)
 

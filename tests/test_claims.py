@@ -213,6 +213,18 @@ def test_u_scan_one_verdict_per_u_across_experiments():
     t = claims.evaluate(summarize(runs, metrics, keys=["experiment", *GROUP]))
     be = _one(t, "u_fig7_lower_bellman")
     assert (be["verdict"], be["note"]) == ("below at every U", "U=10 too few seeds, left out")
+    # one line of two with one seed at one U: its pairs are left out there, the other line's still
+    # count, and no change with U is read into a U where nothing disagrees
+    part = [g | {"finals": g["finals"][:1], "bellman": g["bellman"][:1]} if (g["epochs"], g["algo"]) == ("80", "ddpn")
+            else g for g in groups]
+    runs, metrics = _frames(part)
+    runs, _ = prepare(runs, dedupe_keys=["experiment", *GROUP, "seed"])
+    t = claims.evaluate(summarize(runs, metrics, keys=["experiment", *GROUP]))
+    be = _one(t, "u_fig7_lower_bellman")
+    assert (be["verdict"], be["agrees"]) == ("below at every U", "yes")
+    assert be["note"] == "U=80 pairs left out: ddpn too few seeds dqn"
+    assert "U=80: below; left out: ddpn too few seeds dqn (dpn U=80 +0.200 [" in be["numbers"]
+    assert _one(t, "u_ddpn_ge_dpn")["note"] == "U=80 too few seeds, left out"
     one = [g for g in groups if g["epochs"] != "80"]
     runs, metrics = _frames([g | {"finals": g["finals"][:1], "bellman": g["bellman"][:1]} if g["epochs"] == "10" else g
                              for g in one])
