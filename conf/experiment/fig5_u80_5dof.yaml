@@ -12,7 +12,7 @@
 # seed 1 diverged in iteration 12 after 96 min; a DDPN 2-seed group alone on the idle machine
 # (threads=2, the seeds side by side) 161 min (seed 0 diverged in iteration 13, seed 1 finished).
 # DPN seed 2 (2026-12-18, one thread, a DDPN run beside it) diverged in iteration 8 after 53 min.
-# On a third kind (AMD EPYC, Zen 3, AVX2; 2026-12-18), one thread each, side by side, nothing
+# On a third kind (AMD EPYC, Zen 3, AVX2; 2026-12-18), one thread each, side by side, little
 # else running: DPN seed 3 87.1 min, DDPN seed 2 110.6 min (both finished).
 defaults:
   - override /task: reacher
