@@ -151,6 +151,11 @@ def relation(a, b, stat: str) -> str:
     return "level"
 
 
+def _pair_text(pairs, sep: str = ", ") -> str:
+    """(a line, b line, relation) triples as "ddpn above dqn, dpn level dqn"."""
+    return sep.join(f"{x} {rel} {y}" for x, y, rel in pairs)
+
+
 @dataclass
 class Result:
     verdict: str
@@ -169,7 +174,7 @@ def rule_compare(rows: pd.DataFrame, claim: Claim) -> Result | None:
     found = set(pairs.values())
     verdict = found.pop() if len(found) == 1 else "mixed"
     used = pd.concat([a, b])
-    note = [] if verdict != "mixed" else ["; ".join(f"{x} {v} {y}" for (x, y), v in pairs.items())]
+    note = [] if verdict != "mixed" else [_pair_text(((x, y, v) for (x, y), v in pairs.items()), "; ")]
     note += [n for n in (_diverged_note(used),) if n]
     return Result(verdict, "; ".join(stat_text(r, claim.stat) for _, r in used.iterrows()),
                   beside_text(used, claim.stat), " | ".join(note), used)
@@ -223,18 +228,17 @@ def rule_by_u(rows: pd.DataFrame, claim: Claim) -> Result | None:
     else:
         rels = {rel for rels in seen.values() for rel in rels}
         verdict = f"{rels.pop() if len(rels) == 1 else 'mixed'} at every U"
-    pair_text = lambda ps: ", ".join(f"{x} {r} {y}" for x, y, r in ps)
 
     def cell_text(v: str, known: tuple, left: tuple) -> str:
-        text = "mixed: " + pair_text(known) if v == "mixed" and known else v
-        return text + (f"; left out: {pair_text(left)}" if known and left else "")
+        text = "mixed: " + _pair_text(known) if v == "mixed" and known else v
+        return text + (f"; left out: {_pair_text(left)}" if known and left else "")
     stats = lambda g: "; ".join(stat_text(r, claim.stat, True) for _, r in g.iterrows())
     numbers = [f"U={u:g}: {cell_text(v, known, left)} ({stats(g)})" for u, v, known, left, g in cells]
     if len(free):
         numbers.append(f"per env step, every U: {'; '.join(stat_text(r, claim.stat) for _, r in free.iterrows())}")
     all_used = pd.concat(used)
     note = [f"U={u:g} {v}, left out" for u, v, known, _, _ in cells if not known]
-    note += [f"U={u:g} pairs left out: {pair_text(left)}" for u, _, known, left, _ in cells if known and left]
+    note += [f"U={u:g} pairs left out: {_pair_text(left)}" for u, _, known, left, _ in cells if known and left]
     note += [n for n in (_diverged_note(all_used),) if n]
     return Result(verdict, "; ".join(numbers), beside_text(all_used, claim.stat, True), " | ".join(note), all_used)
 
