@@ -10,7 +10,7 @@ APT_PKGS := $(shell cat .ci/apt-packages.txt 2>/dev/null)
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 
-.PHONY: install system-deps train test test-slow bench ui lint clean
+.PHONY: install system-deps train test test-slow bench results ui lint clean
 
 $(STAMP): pyproject.toml .ci/apt-packages.txt
 	@$(MAKE) --no-print-directory system-deps
@@ -56,6 +56,11 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	@for f in bench/bench_*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done
+
+# Every published result (docs/results/: reports, claims, the results page; README's block)
+# rebuilt from the archives committed there, in an empty temporary store (dpnlab results).
+results: $(STAMP)
+	$(BIN)/dpnlab results $(ARGS)
 
 ui: $(STAMP)
 	$(BIN)/dpnlab ui

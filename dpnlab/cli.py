@@ -39,6 +39,7 @@ commands:
   report   figures + tables   dpnlab report report.experiment=reacher-5dof [report.sweep=ID] [report.out=DIR]
   claims   paper's claims     dpnlab claims [report.experiment=a,b] [report.out=DIR]   (claims.md + claims.csv)
   import   runs from files   dpnlab import docs/results/fig5_u80_5dof [tracking.uri=...]  (a report's runs.csv)
+  results  rebuild results   dpnlab results [root=docs/results] [readme=README.md]   (make results)
   rollout  greedy episode     dpnlab rollout run=<run id | run dir>      (frame strip PNG + GIF)
   gradcam  Grad-CAM maps      dpnlab gradcam run=<run id | run dir>
   ui       MLflow UI          dpnlab ui [--port 5000] [--uri sqlite:///...]
@@ -50,7 +51,8 @@ options of the Hydra commands: --cfg job (print the config), --help (Hydra's hel
 
 # commands that take their own key=value arguments: "module:function(argv) -> exit code"
 PLAIN = {"report": "dpnlab.report:main", "rollout": "dpnlab.rollout:main", "gradcam": "dpnlab.rollout:gradcam_main",
-         "claims": "dpnlab.commands.claims:main", "import": "dpnlab.commands.import_runs:main"}
+         "claims": "dpnlab.commands.claims:main", "import": "dpnlab.commands.import_runs:main",
+         "results": "dpnlab.commands.results:main"}
 
 #: where ``dpnlab demo`` keeps its log (demo.log, .hydra/): named as a demo, not as a training run
 DEMO_DIR = "runs/hydra/${now:%Y-%m-%d}/${now:%H-%M-%S}-demo-${task.name}-${demo.mode}"

@@ -1,0 +1,172 @@
+"""``dpnlab results [root=docs/results] [readme=README.md]``: every published result rebuilt
+from the archives committed under ``root``, in one command (``make results``).
+
+Why: the results were assembled by hand from stores that no longer exist (claims tables
+spliced from several, dated snapshot folders); what a reader sees could not be traced to data
+in the repository. This command starts from an empty temporary store, imports every folder of
+``root`` that holds a report's archive (``runs.csv``, ``metrics.csv.gz``:
+:func:`dpnlab.archive.import_dirs`), regenerates each one's report into that folder (the
+functions ``dpnlab report report.experiment=<preset> report.out=<folder>`` runs), the claims
+into ``root/claims/`` (``dpnlab claims``: claims.csv, claims.md), the results page
+``root/README.md`` (:mod:`dpnlab.results_page`) and the block between the results markers of
+``readme`` (``readme=none`` leaves it).
+
+Everything is made in a staging folder first and copied over only once all of it is made, and
+only files whose bytes change are written: a bad archive is one line, exit 2, and nothing
+touched; running it twice, or on a fresh clone, leaves ``git status`` clean. Folders without
+``runs.csv`` and ``summary.md`` (``bench/``, the rollouts) are never read or written.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import pandas as pd
+
+from dpnlab import archive, report, results_page
+from dpnlab.commands import claims as claims_cmd
+from dpnlab.config import ConfigError
+from dpnlab.report_data import summarize
+
+USAGE = "dpnlab results [root=docs/results] [readme=README.md | readme=none]"
+CLAIMS = "claims"                          # root's folder of the claims (never a preset)
+CLAIMS_FILES = ("claims.csv", "claims.md")  # what of `dpnlab claims`' output is published
+PAGE = "README.md"
+
+
+class Failed(Exception):
+    """A command run inside the rebuild failed and said why: exit with its code, nothing more."""
+
+
+def parse_args(argv: list[str]) -> tuple[Path, Path | None]:
+    """(root, readme or None); a ConfigError naming the key for bad input."""
+    values = {"root": "docs/results", "readme": "README.md"}
+    for arg in argv:
+        key, eq, value = arg.partition("=")
+        if not eq or key not in values:
+            raise ConfigError(f"results: unknown argument {arg!r} (usage: {USAGE})")
+        if not value:
+            raise ConfigError(f"{key}: empty")
+        values[key] = value
+    root = Path(values["root"])
+    if not root.is_dir():
+        raise ConfigError(f"root: no folder {root}")
+    readme = None if values["readme"].lower() == "none" else Path(values["readme"])
+    if readme is not None and not readme.is_file():
+        raise ConfigError(f"readme: no file {readme} (readme=none leaves the README alone)")
+    return root, readme
+
+
+def folders(root: Path) -> tuple[list[Path], list[str]]:
+    """(folders holding an archive, names of folders holding a report but no archive)."""
+    subs = sorted(p for p in root.iterdir() if p.is_dir() and p.name != CLAIMS)
+    held = [p for p in subs if (p / archive.RUNS).exists() or (p / archive.METRICS).exists()]
+    stale = [p.name for p in subs if p not in held and (p / "summary.md").exists()]
+    return held, stale
+
+
+def _old_claims(root: Path) -> pd.DataFrame | None:
+    """The claims table this rebuild replaces (its change-log's "old"); None where unreadable."""
+    try:
+        return pd.read_csv(root / CLAIMS / "claims.csv", dtype=str, keep_default_na=False)
+    except (OSError, ValueError):
+        return None
+
+
+def rebuild_report(folder: Path, uri: str, out: Path) -> results_page.Rebuilt:
+    """One preset's report, as ``dpnlab report`` makes it, into ``out`` (the figures, summary,
+    archive; no report run is logged: the store is thrown away)."""
+    args = results_page.report_args(folder.name)
+    opts = report.parse_args([*args, f"tracking.uri={uri}"])
+    client, runs, metrics, warnings = report.collect(opts)
+    runs_id, metrics_id = by_identity(runs, metrics)
+    summary = summarize(runs_id, metrics_id, opts.report.threshold)
+    report.write(out, runs_id, metrics_id, summary, opts, warnings)
+    archive.write(out, client, runs)              # reads the store: its own run ids
+    return results_page.Rebuilt(folder.name, runs_id, metrics_id, summary, args)
+
+
+def by_identity(runs: pd.DataFrame, metrics: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Both tables keyed by each run's identity (the id it was imported from,
+    ``tags.dpnlab.source_run``), not by the id the temporary store gave it: the seeds of a group
+    are then taken in the same order on every rebuild, so a mean over three or more of them
+    comes out the same to the last bit (float addition is not associative)."""
+    col = f"tags.{archive.SOURCE_TAG}"
+    if col not in runs:
+        return runs, metrics
+    ident = dict(zip(runs["run_id"], runs[col].where(runs[col].notna() & (runs[col] != ""), runs["run_id"])))
+    metrics = metrics.assign(run_id=metrics["run_id"].map(ident))
+    metrics = metrics.sort_values(["run_id", "key", "step", "timestamp"], kind="stable").reset_index(drop=True)
+    return runs.assign(run_id=runs["run_id"].map(ident)), metrics
+
+
+def _publish(stage: Path, root: Path) -> list[Path]:
+    """Copy every staged file over its place under ``root``, writing only those that change."""
+    changed = []
+    for src in sorted(p for p in stage.rglob("*") if p.is_file()):
+        dst = root / src.relative_to(stage)
+        if not dst.is_file() or dst.read_bytes() != src.read_bytes():
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, dst)
+            changed.append(dst)
+    return changed
+
+
+def build(root: Path, readme: Path | None, tmp: Path) -> list[Path]:
+    """Everything into ``tmp/stage`` (the store in ``tmp``), then published; the files changed."""
+    held, stale = folders(root)
+    readme_text = readme.read_text() if readme is not None else None
+    if readme is not None and readme_text is not None:
+        try:
+            results_page.replace_block(readme_text, "", readme)     # the markers are there: checked first
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
+    uri = f"sqlite:///{tmp / 'mlflow.db'}"
+    archive.import_dirs(uri, held)                # reads and checks every archive before the store
+    stage = tmp / "stage"
+    built = {}
+    for folder in held:
+        if folder.name not in set(pd.read_csv(folder / archive.RUNS, dtype=str, usecols=["experiment"])["experiment"]):
+            raise ConfigError(f"results: {folder / archive.RUNS} holds no run of the experiment {folder.name!r} "
+                              "(a folder of root is named after its preset)")
+        built[folder.name] = rebuild_report(folder, uri, stage / folder.name)
+    code = claims_cmd.main([f"tracking.uri={uri}", f"report.out={tmp / 'claims'}"])
+    if code:
+        raise Failed(code)                        # dpnlab claims has printed its one line
+    (stage / CLAIMS).mkdir(parents=True)
+    for name in CLAIMS_FILES:
+        shutil.copyfile(tmp / "claims" / name, stage / CLAIMS / name)
+    new = pd.read_csv(stage / CLAIMS / "claims.csv", dtype=str, keep_default_na=False)
+    old_csv = root / CLAIMS / "claims.csv"
+    unchanged = old_csv.is_file() and old_csv.read_bytes() == (stage / CLAIMS / "claims.csv").read_bytes()
+    old_page = (root / PAGE).read_text() if (root / PAGE).is_file() else None
+    log = results_page.kept_changes(old_page) if unchanged else None
+    log = log if log is not None else results_page.changes(_old_claims(root), new)
+    (stage / PAGE).write_text(results_page.page(built, new, log, stale))
+    changed = _publish(stage, root)
+    if readme is not None and readme_text is not None:
+        block = results_page.readme_block(new, results_page.link(root / PAGE, readme))
+        text = results_page.replace_block(readme_text, block, readme)
+        if text != readme_text:
+            readme.write_text(text)
+            changed.append(readme)
+    return changed
+
+
+def main(argv: list[str]) -> int:
+    try:
+        root, readme = parse_args(argv)
+        with tempfile.TemporaryDirectory(prefix="dpnlab-results-") as tmp:
+            changed = build(root, readme, Path(tmp))
+    except ConfigError as err:
+        print(f"dpnlab: error: {err}", file=sys.stderr)
+        return 2
+    except Failed as err:
+        return int(err.args[0])
+    print(f"results: {len(changed)} file(s) changed under {root}" + (f" and {readme}" if readme else ""))
+    for path in changed:
+        print(f"  {path}")
+    return 0
