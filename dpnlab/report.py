@@ -281,7 +281,7 @@ def write(out: Path, runs: pd.DataFrame, metrics: pd.DataFrame, summary: pd.Data
     written = []
     for name, draw in FIGURES.items():
         fig = draw(runs, metrics)
-        fig.savefig(out / name, dpi=110)
+        fig.savefig(out / name, dpi=110, metadata={"Software": None})   # no version in the bytes
         written.append(out / name)
     summary.to_csv(out / "summary.csv", index=False)
     head = [f"# dpnlab report ({len(runs)} runs, {len(summary)} groups)", ""]
