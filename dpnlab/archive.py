@@ -2,31 +2,67 @@
 
 Why: the MLflow store lives on the machine that trained (``runs/mlflow.db``, never committed);
 the figures, summaries and claims committed under ``docs/results/`` are drawn from it. When
-that machine is gone, so is every run behind them: a later report over several experiments,
-the claims table, a colleague's MLflow UI cannot be rebuilt from the repository. So
-``dpnlab report`` also writes the runs it drew from (:func:`write`):
+that machine is gone, so is every run behind them. So ``dpnlab report`` and ``dpnlab claims``
+also write the runs they drew from (:func:`write`):
 
 - ``runs.csv``: one row per run: ``run_id``, ``experiment``, ``run_name``, ``mlflow_status``,
   ``start_time``, ``end_time`` (ms), then every param as ``params.<key>`` and every tag but
-  MLflow's own as ``tags.<key>``, all as the text the store holds;
+  MLflow's own as ``tags.<key>``;
 - ``metrics.csv.gz``: every metric history of those runs (``run_id, key, step, value,
   timestamp``), values written exactly (float repr round-trips); gzip without a timestamp, so
   the same runs give the same bytes.
 
-``dpnlab import DIR... [tracking.uri=...]`` (:func:`import_dirs`) creates the runs in a store:
-same experiment names, params, tags, metric histories, status and times; each new run is
-tagged ``dpnlab.source_run`` with its original id, and a run already there (by that tag or by
-its id) is skipped, so importing twice adds nothing. Not carried: artifacts (checkpoints,
-logs) and the parent-run link (``mlflow.parentRunId``; the ``sweep_id`` tag that
-``report.sweep`` also reads is kept).
+No path of the machine travels: an absolute path in a param or tag (``tracking.uri``, the
+``out_dir``/``sweep_dir``/``group_dir`` tags, ``demo_source``, ``resume``, overrides) is kept
+from its last ``runs`` folder on (``runs/sweeps/…``, the project's home of stores, sweeps and
+demos), else as ``<abs>/<name>`` (:func:`portable`). Import applies the same rule to archives
+written before, so a copy never differs from another only by where it was made.
+
+``dpnlab import DIR...`` (:func:`import_dirs`) is idempotent and order-independent:
+
+- **Identity**: a run is its *original* id: the ``dpnlab.source_run`` tag when the row has one
+  (a run that was itself imported, then archived again), else its ``run_id``. Every created run
+  carries that tag, so an identity survives any number of export/import rounds, and copies of
+  one identity in one folder, in several folders, or in the store are copies of one run.
+- **Which copy is kept**: of all copies of an identity (the folders' and the store's active
+  ones) the greatest by :meth:`Copy.order`: (status rank FINISHED > FAILED = KILLED > RUNNING =
+  SCHEDULED, metric rows, end time, content digest). A run's snapshots only grow in time (metric
+  rows are never removed, every end moves ``end_time`` on), so among copies of equal status the
+  later snapshot wins; a finished run beats a snapshot taken while it ran or after a resume that
+  never ended; the digest (sha256 of the copy's content) makes the order total, so the kept copy
+  is a function of the *set* of copies seen, whatever the order of folders or repeats. A better
+  copy is created first, then the store's older copies deleted (``delete_run``: readers search
+  active runs only), so an interrupted import never loses a run. A run trained in this store (no
+  ``dpnlab.source_run`` tag) is never replaced: it has artifacts and checkpoints a copy lacks.
+- **Validation**: every folder is read and checked whole before the store is opened (or
+  created): required columns, every row complete (a row cut short, a file without its final
+  newline, a quote left open), a non-empty ``run_id``/``experiment``/``run_name``, a status of
+  MLflow's ``RunStatus``, times in integer ms, no ``run_id`` twice; metrics really gzip-compressed
+  CSV, integer ``step``/``timestamp``, a number as ``value`` (empty: NaN, as older archives wrote
+  it), every ``run_id`` one of ``runs.csv``. The first fault is one ConfigError naming the file
+  and its line; the store stays exactly as it was.
+
+Not carried: artifacts (checkpoints, logs) and the parent-run link (``mlflow.parentRunId``;
+the ``sweep_id`` tag that ``report.sweep`` also reads is kept); a param or tag with an empty
+value (the CSV cannot tell it from a missing one).
 """
 
 from __future__ import annotations
 
+import csv
+import hashlib
+import io
+import json
 import math
+import re
 from collections.abc import Iterable
+from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from mlflow.entities import RunStatus
+from mlflow.exceptions import MlflowException
 
 from dpnlab.config import ConfigError
 from dpnlab.tracking import Tracker, open_store, resolve_uri
@@ -40,16 +76,84 @@ METRICS = "metrics.csv.gz"
 RUN_COLUMNS = ("run_id", "experiment", "run_name", "mlflow_status", "start_time", "end_time")
 METRIC_COLUMNS = ("run_id", "key", "step", "value", "timestamp")
 SOURCE_TAG = "dpnlab.source_run"
+STATUSES = tuple(sorted(RunStatus.to_string(s) for s in RunStatus.all_status()))
+#: which copy of a run is kept first: a finished one, then one that ended otherwise, then a snapshot
+RANK = {"FINISHED": 2, "FAILED": 1, "KILLED": 1, "RUNNING": 0, "SCHEDULED": 0}
 #: MLflow's limits for one log_batch call
 PARAMS_PER_CALL, METRICS_PER_CALL = 100, 1000
 _GZIP = {"method": "gzip", "mtime": 0}
+_FLOAT_MAX = 1.7976931348623157e308      # MLflow's sqlite store keeps ±inf as ±this
+# an absolute path: after sqlite:/// or file://, or where a word, path or URL cannot go on
+_ABS_PATH = re.compile(r"(?:(?P<scheme>sqlite:///|file://)|(?<![\w./~:>-]))(?P<path>/[^\s'\",;()\[\]{}<>]+)")
 
 
+def portable(text: str) -> str:
+    """``text`` with each absolute path made one of no machine: from its last ``runs`` folder
+    on, else ``<abs>/<name>`` (``sqlite:////x/runs/mlflow.db`` -> ``sqlite:///runs/mlflow.db``).
+    Idempotent, so an archive written before this rule reads as one written after it."""
+    def relative(m: re.Match) -> str:
+        parts = [p for p in m["path"].split("/") if p]
+        if "runs" in parts:
+            rel = "/".join(parts[len(parts) - 1 - parts[::-1].index("runs"):])
+        else:
+            rel = f"<abs>/{parts[-1]}" if parts else "<abs>"
+        return ("sqlite:///" if m["scheme"] == "sqlite:///" else "") + rel
+    return _ABS_PATH.sub(relative, text)
+
+
+def _value(v: float) -> float:
+    """A metric value as the sqlite store gives it back: ±inf as ±max, -0.0 as 0.0."""
+    v = float(v)
+    return math.copysign(_FLOAT_MAX, v) if math.isinf(v) else v + 0.0
+
+
+@dataclass(frozen=True)
+class Copy:
+    """One copy of a run (an archive row, or a run of the store), as two copies are compared."""
+    identity: str
+    experiment: str
+    name: str
+    status: str
+    start: int
+    end: int | None
+    params: tuple[tuple[str, str], ...]
+    tags: tuple[tuple[str, str], ...]                      # neither MLflow's own nor SOURCE_TAG
+    metrics: tuple[tuple[str, int, int, str], ...]         # (key, step, timestamp, repr(value)), sorted
+    origin: str                                            # this copy's run id
+
+    @cached_property
+    def digest(self) -> str:
+        content = [self.experiment, self.name, self.status, self.start, self.end, self.params, self.tags, self.metrics]
+        return hashlib.sha256(json.dumps(content).encode()).hexdigest()
+
+    def order(self) -> tuple[int, int, int, str]:
+        """The total order of copies of one run: the greatest is kept (module docstring)."""
+        return RANK[self.status], len(self.metrics), -1 if self.end is None else self.end, self.digest
+
+
+def _copy(identity: str, info: dict, params: dict, tags: dict, metrics: Iterable[tuple], origin: str) -> Copy:
+    """A :class:`Copy` in canonical form: paths portable, empty values and MLflow's tags left out."""
+    keep = lambda d: tuple(sorted((k, portable(v)) for k, v in d.items() if v != ""))
+    tags = {k: v for k, v in tags.items() if k != SOURCE_TAG and not k.startswith("mlflow.")}
+    rows = tuple(sorted({(k, int(s), int(t), repr(_value(v))) for k, s, t, v in metrics}))
+    return Copy(identity, info["experiment"], info["name"], info["status"], info["start"], info["end"],
+                keep(params), keep(tags), rows, origin)
+
+
+# ---------------------------------------------------------------------------------- writing
 def run_table(runs: pd.DataFrame) -> pd.DataFrame:
     """The archive's columns of a report's runs table (what :func:`dpnlab.report.load` read
-    from the store; derived columns such as ``state`` or ``variant`` are recomputed on import)."""
+    from the store; derived columns such as ``state`` or ``variant`` are recomputed on import),
+    paths made :func:`portable`, times as integer ms."""
+    import pandas as pd
     cols = [c for c in runs.columns if c in RUN_COLUMNS or c.startswith(("params.", "tags."))]
-    return runs[cols].sort_values("run_id", kind="stable").reset_index(drop=True)
+    table = runs[cols].sort_values("run_id", kind="stable").reset_index(drop=True)
+    for c in cols:
+        if c.startswith(("params.", "tags.")):
+            table[c] = table[c].map(lambda v: portable(v) if isinstance(v, str) else v)
+        elif c in ("start_time", "end_time"):
+            table[c] = pd.to_numeric(table[c], errors="coerce").astype("Int64")
+    return table
 
 
 def histories(client: MlflowClient, keys: dict[str, Iterable[str]]) -> pd.DataFrame:
@@ -69,99 +173,215 @@ def write(out: Path, client: MlflowClient, runs: pd.DataFrame) -> list[Path]:
     table = run_table(runs)
     table.to_csv(out / RUNS, index=False)
     every = {run_id: client.get_run(run_id).data.metrics.keys() for run_id in table["run_id"]}
-    histories(client, every).to_csv(out / METRICS, index=False, compression=_GZIP)
+    histories(client, every).to_csv(out / METRICS, index=False, na_rep="nan", compression=_GZIP)
     return [out / RUNS, out / METRICS]
 
 
 # ---------------------------------------------------------------------------------- reading
-def read(folder: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(runs, metrics) of one archive folder; a ConfigError naming the file where it is
-    missing or lacks a column."""
-    import pandas as pd
-    tables = []
-    for name, cols, kwargs in ((RUNS, RUN_COLUMNS, {"dtype": str, "keep_default_na": False}),
-                               (METRICS, METRIC_COLUMNS, {"dtype": {"run_id": str, "key": str}})):
-        path = folder / name
-        if not path.is_file():
-            raise ConfigError(f"import: no {name} in {folder} (a folder written by dpnlab report)")
-        try:
-            table = pd.read_csv(path, **kwargs)
-        except (ValueError, OSError, EOFError) as err:
-            raise ConfigError(f"import: {path} is not readable ({str(err).splitlines()[0]})") from None
-        missing = [c for c in cols if c not in table.columns]
-        if missing:
-            raise ConfigError(f"import: {path} lacks the column(s) {', '.join(missing)}")
-        tables.append(table)
-    runs, metrics = tables
-    unknown = sorted(set(metrics["run_id"]) - set(runs["run_id"]))
-    if unknown:
-        raise ConfigError(f"import: {folder / METRICS} has metrics of run(s) not in {RUNS}: {', '.join(unknown[:3])}")
-    return runs, metrics
+def _bad(path: Path, line: int, what: str) -> ConfigError:
+    return ConfigError(f"import: {path} line {line}: {what}")
 
 
-def _ms(text: str) -> int | None:
+def _ms(path: Path, line: int, col: str, text: str, required: bool) -> int | None:
+    """A time in ms (``1797479651511``, or ``1797479651511.0`` as older archives wrote it)."""
+    if text == "" and not required:
+        return None
     try:
         value = float(text)
     except ValueError:
-        return None
-    return None if math.isnan(value) else int(value)
+        value = math.nan
+    if not math.isfinite(value) or value != int(value) or value < 0:
+        raise _bad(path, line, f"{col} {text!r} is not a time in ms")
+    return int(value)
 
 
-def _present(client: MlflowClient, exp_id: str) -> set[str]:
-    """Ids this experiment already holds (active runs: a deleted one may be imported again): its
-    runs' own and those they were imported from."""
+def _run_rows(path: Path) -> list[tuple[int, dict[str, str]]]:
+    """(line, row) of every row of a runs.csv, each row complete and checked."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"import: {path} is not a UTF-8 CSV file") from None
+    except OSError as err:
+        raise ConfigError(f"import: {path} is not readable ({err.strerror or err})") from None
+    if text and not text.endswith("\n"):
+        raise _bad(path, text.count("\n") + 1, "the file ends inside this row (cut short: no final newline)")
+    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+    rows, seen = [], {}
+    try:
+        header = next(reader, [])
+        missing = [c for c in RUN_COLUMNS if c not in header]
+        if missing:
+            raise ConfigError(f"import: {path} lacks the column(s) {', '.join(missing)}")
+        twice = sorted({c for c in header if header.count(c) > 1})
+        if twice:
+            raise ConfigError(f"import: {path} has the column(s) {', '.join(twice)} twice")
+        start = reader.line_num + 1
+        for fields in reader:
+            line, start = start, reader.line_num + 1
+            if not fields:
+                continue
+            if len(fields) != len(header):
+                raise _bad(path, line, f"{len(fields)} fields, the header has {len(header)} (a row cut short?)")
+            row = dict(zip(header, fields))
+            for col in ("run_id", "experiment", "run_name", "mlflow_status"):
+                if row[col] == "":
+                    raise _bad(path, line, f"{col} is empty")
+            if row["mlflow_status"] not in STATUSES:
+                raise _bad(path, line, f"mlflow_status {row['mlflow_status']!r} is not an MLflow status "
+                                       f"({', '.join(STATUSES)})")
+            row["start_time"] = _ms(path, line, "start_time", row["start_time"], True)
+            row["end_time"] = _ms(path, line, "end_time", row["end_time"], False)
+            if row["run_id"] in seen:
+                raise _bad(path, line, f"run_id {row['run_id']} again (line {seen[row['run_id']]})")
+            seen[row["run_id"]] = line
+            rows.append((line, row))
+    except csv.Error as err:
+        raise _bad(path, reader.line_num, f"not CSV ({err})") from None
+    return rows
+
+
+def _metric_table(path: Path, known: set[str]) -> pd.DataFrame:
+    """metrics.csv.gz, every row complete and typed (step, timestamp int; value float)."""
+    import pandas as pd
+    try:
+        table = pd.read_csv(path, dtype=str, keep_default_na=False, compression="gzip", encoding="utf-8")
+    except pd.errors.ParserError as err:
+        m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(err))
+        if m:
+            raise _bad(path, int(m[2]), f"{m[3]} fields, the header has {m[1]}") from None
+        raise ConfigError(f"import: {path} is not CSV ({str(err).splitlines()[0]})") from None
+    except (OSError, EOFError, ValueError) as err:   # not gzip, cut short, not UTF-8, empty
+        raise ConfigError(f"import: {path} is not a gzip-compressed CSV file ({str(err).splitlines()[0]})") from None
+    missing = [c for c in METRIC_COLUMNS if c not in table.columns]
+    if missing:
+        raise ConfigError(f"import: {path} lacks the column(s) {', '.join(missing)}")
+    integer = lambda s: s.str.fullmatch(r"-?\d{1,18}")
+    number = lambda s: (s == "") | pd.to_numeric(s, errors="coerce").notna() | s.str.lower().isin(["nan", "-nan"])
+    checks = (("run_id", lambda s: s.isin(known), f"is not a run_id of {RUNS}"), ("key", lambda s: s != "", "is empty"),
+              ("step", integer, "is not an integer"), ("value", number, "is not a number"),
+              ("timestamp", integer, "is not an integer"))
+    faults = []
+    for col, ok, what in checks:
+        bad = ~ok(table[col]).fillna(False).astype(bool)
+        if bad.any():
+            i = int(bad.to_numpy().argmax())
+            faults.append((i, [c for c, _, _ in checks].index(col), f"{col} {table[col].iloc[i]!r} {what}"))
+    if faults:
+        i, _, what = min(faults)
+        raise _bad(path, i + 2, what + (" (a row cut short?)" if "''" in what else ""))
+    table["value"] = table["value"].replace("", "nan").astype(float)
+    return table.astype({"step": "int64", "timestamp": "int64"})
+
+
+def read(folder: Path) -> list[Copy]:
+    """Every run of one archive folder as a :class:`Copy`; a ConfigError naming the file (and
+    line) of the first fault, before anything is written anywhere."""
+    for name in (RUNS, METRICS):
+        if not (folder / name).is_file():
+            raise ConfigError(f"import: no {name} in {folder} (a folder written by dpnlab report)")
+    rows = _run_rows(folder / RUNS)
+    metrics = _metric_table(folder / METRICS, {row["run_id"] for _, row in rows})
+    by_run = {rid: list(zip(g["key"], g["step"].tolist(), g["timestamp"].tolist(), g["value"].tolist()))
+              for rid, g in metrics.groupby("run_id", sort=False)}
+    copies = []
+    for _, row in rows:
+        info = {"experiment": row["experiment"], "name": row["run_name"], "status": row["mlflow_status"],
+                "start": row["start_time"], "end": row["end_time"]}
+        params = {k.removeprefix("params."): v for k, v in row.items() if k.startswith("params.")}
+        tags = {k.removeprefix("tags."): v for k, v in row.items() if k.startswith("tags.")}
+        copies.append(_copy(tags.get(SOURCE_TAG) or row["run_id"], info, params, tags,
+                            by_run.get(row["run_id"], []), row["run_id"]))
+    return copies
+
+
+# ---------------------------------------------------------------------------------- the store
+def _held(client: MlflowClient, identities: dict[str, str]) -> dict[str, list]:
+    """identity -> the store's active runs of it (deleted ones are no copy: readers skip them).
+    ``identities``: id -> identity, also for the archives' own ids of imported copies, so that a
+    copy tagged with such an id (an import that overwrote the tag) is seen as what it is."""
     from mlflow.entities import ViewType
-    have, token = set(), None
-    while True:
-        page = client.search_runs([exp_id], "", run_view_type=ViewType.ACTIVE_ONLY, max_results=1000, page_token=token)
+    exp_ids = [e.experiment_id for e in client.search_experiments()]
+    held: dict[str, list] = {}
+    token = None
+    while exp_ids:
+        page = client.search_runs(exp_ids, "", run_view_type=ViewType.ACTIVE_ONLY, max_results=1000, page_token=token)
         for r in page:
-            have |= {r.info.run_id, r.data.tags.get(SOURCE_TAG, r.info.run_id)}
+            identity = identities.get(r.data.tags.get(SOURCE_TAG) or r.info.run_id)
+            if identity is not None:
+                held.setdefault(identity, []).append(r)
         token = page.token
         if not token:
-            return have
+            break
+    return held
 
 
-def _create(client: MlflowClient, exp_id: str, row: dict, metrics: pd.DataFrame) -> str:
-    """One archived run as a new run of ``exp_id``; its id."""
+def _stored(client: MlflowClient, run, identity: str, experiments: dict[str, str]) -> Copy:
+    info = {"experiment": experiments.get(run.info.experiment_id, run.info.experiment_id), "name": run.info.run_name,
+            "status": run.info.status, "start": run.info.start_time, "end": run.info.end_time}
+    metrics = [(k, m.step, m.timestamp, m.value) for k in run.data.metrics for m in
+               client.get_metric_history(run.info.run_id, k)]
+    return _copy(identity, info, run.data.params, run.data.tags, metrics, run.info.run_id)
+
+
+def _create(client: MlflowClient, exp_id: str, copy: Copy) -> str:
+    """``copy`` as a new run of ``exp_id`` tagged with its identity; its id. Status and both
+    times as archived (MLflow would put *now* in a missing time)."""
     from mlflow.entities import Metric, Param
-    tags = {k.removeprefix("tags."): v for k, v in row.items() if k.startswith("tags.") and v != ""}
-    tags[SOURCE_TAG] = row["run_id"]
-    run = client.create_run(exp_id, start_time=_ms(row["start_time"]), tags=tags, run_name=row["run_name"] or None)
-    run_id = run.info.run_id
-    params = [Param(k.removeprefix("params."), v) for k, v in row.items() if k.startswith("params.") and v != ""]
+    tags = dict(copy.tags) | {SOURCE_TAG: copy.identity}
+    run_id = client.create_run(exp_id, start_time=copy.start, tags=tags, run_name=copy.name).info.run_id
+    params = [Param(k, v) for k, v in copy.params]
     for i in range(0, len(params), PARAMS_PER_CALL):
         client.log_batch(run_id, params=params[i:i + PARAMS_PER_CALL])
-    values = [Metric(k, float(v), int(t), int(s)) for k, s, v, t in
-              metrics[["key", "step", "value", "timestamp"]].itertuples(index=False)]
+    values = [Metric(k, float(v), t, s) for k, s, t, v in copy.metrics]
     for i in range(0, len(values), METRICS_PER_CALL):
         client.log_batch(run_id, metrics=values[i:i + METRICS_PER_CALL])
-    status = row["mlflow_status"] or "FINISHED"
-    if status != "RUNNING":
-        client.set_terminated(run_id, status=status, end_time=_ms(row["end_time"]))
+    if copy.end is not None:   # also a run RUNNING again after a resume keeps its last end time
+        client.set_terminated(run_id, status="FINISHED" if RANK[copy.status] == 0 else copy.status, end_time=copy.end)
+    if copy.end is None or RANK[copy.status] == 0:
+        client.update_run(run_id, status=copy.status)   # keeps end_time as it is
     return run_id
 
 
-def import_dirs(uri: str | None, folders: list[Path]) -> list[tuple[Path, int, int]]:
-    """Load each archive folder into the store at ``uri`` (created if missing); returns
-    (folder, runs created, runs skipped as already there) per folder. Every folder is read and
-    checked before the store is touched."""
-    import pandas as pd
-    archives = [(folder, *read(folder)) for folder in folders]
+def import_dirs(uri: str | None, folders: list[Path]) -> list[tuple[Path, int, int, int]]:
+    """Load the archive folders into the store at ``uri`` (created if missing), keeping the best
+    copy of each run (module docstring); returns per folder (folder, runs imported, older copies
+    it replaced in the store, rows not imported: a copy as good or better is in the store or
+    in the folders given). Every folder is read and checked before the store is opened."""
+    archives = [(folder, read(folder)) for folder in folders]
+    best: dict[str, tuple[Copy, int]] = {}
+    for i, (_, copies) in enumerate(archives):
+        for c in copies:
+            if c.identity not in best or c.order() > best[c.identity][0].order():
+                best[c.identity] = (c, i)
     uri = resolve_uri(uri)
-    client = open_store(uri)
-    done = []
-    for folder, runs, metrics in archives:
-        created = skipped = 0
-        by_run = dict(tuple(metrics.groupby("run_id", sort=False)))
-        for name, rows in runs.groupby("experiment", sort=True):
-            exp_id = Tracker(uri, name).experiment_id()
-            have = _present(client, exp_id)
-            for row in rows.to_dict("records"):
-                if row["run_id"] in have:
-                    skipped += 1
-                    continue
-                _create(client, exp_id, row, by_run.get(row["run_id"], pd.DataFrame(columns=list(METRIC_COLUMNS))))
-                have.add(row["run_id"])
-                created += 1
-        done.append((folder, created, skipped))
-    return done
+    try:
+        client = open_store(uri)
+        held = _held(client, {c.origin: c.identity for _, copies in archives for c in copies} | {i: i for i in best})
+    except MlflowException as err:
+        raise ConfigError(f"tracking.uri: {uri} is not an MLflow store MLflow can open "
+                          f"({str(err.message).splitlines()[0]})") from None
+    except OSError as err:
+        raise ConfigError(f"tracking.uri: cannot create or open the store {uri} ({err.strerror or err})") from None
+    experiments = {e.experiment_id: e.name for e in client.search_experiments()}
+    exp_ids: dict[str, str] = {}
+    created, replaced = [0] * len(archives), [0] * len(archives)
+    for identity in sorted(best):
+        copy, i = best[identity]
+        runs = held.get(identity, [])
+        if any(SOURCE_TAG not in r.data.tags for r in runs):
+            continue                                   # trained in this store: never replaced
+        stored = [_stored(client, r, identity, experiments) for r in runs]
+        keep = max(stored, key=Copy.order, default=None)
+        if keep is None or copy.order() > keep.order():
+            if copy.experiment not in exp_ids:
+                exp_ids[copy.experiment] = Tracker(uri, copy.experiment).experiment_id()
+            _create(client, exp_ids[copy.experiment], copy)
+            created[i] += 1
+            keep = None
+        for run, old in zip(runs, stored):             # the better copy exists first: nothing is lost
+            if old is not keep:
+                client.delete_run(old.origin)
+                replaced[i] += 1
+            elif run.data.tags[SOURCE_TAG] != identity:   # tagged by an import that overwrote the tag
+                client.set_tag(old.origin, SOURCE_TAG, identity)
+    return [(folder, created[i], replaced[i], len(copies) - created[i]) for i, (folder, copies) in enumerate(archives)]

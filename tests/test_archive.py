@@ -86,7 +86,7 @@ def test_import_twice_adds_nothing_and_the_running_run_stays_running(written, im
     before = run_count(imported["db"])
     n = len(pd.read_csv(written["out"] / archive.RUNS))
     assert before == n + 1                  # and the report run of the rebuilt report
-    assert archive.import_dirs(imported["uri"], [written["out"]]) == [(written["out"], 0, n)]
+    assert archive.import_dirs(imported["uri"], [written["out"]]) == [(written["out"], 0, 0, n)]
     assert run_count(imported["db"]) == before
     client = MlflowClient(imported["uri"])
     exp = client.get_experiment_by_name("synth").experiment_id
@@ -96,7 +96,7 @@ def test_import_twice_adds_nothing_and_the_running_run_stays_running(written, im
 
 def test_import_into_the_store_it_came_from_adds_nothing(written, store):  # noqa: F811
     n = len(pd.read_csv(written["out"] / archive.RUNS))
-    assert archive.import_dirs(store["uri"], [written["out"]]) == [(written["out"], 0, n)]
+    assert archive.import_dirs(store["uri"], [written["out"]]) == [(written["out"], 0, 0, n)]
 
 
 @pytest.mark.parametrize("case, expected", [
@@ -126,7 +126,7 @@ def test_bad_import_input_is_one_line_exit_2_and_no_store(case, expected, writte
             expected += f"{folder / archive.RUNS} lacks the column(s) mlflow_status"
         else:
             runs = runs.iloc[1:]
-            expected += f"{folder / archive.METRICS} has metrics of run(s) not in runs.csv"
+            expected += f"{folder / archive.METRICS} line "
         runs.to_csv(folder / archive.RUNS, index=False)
         metrics.to_csv(folder / archive.METRICS, index=False)
     good = tmp_path / "good"             # a good folder first: nothing of it may be imported either

@@ -1,11 +1,14 @@
 """``dpnlab import DIR... [tracking.uri=URI]``: the runs a report archived (``runs.csv``,
 ``metrics.csv.gz``: :mod:`dpnlab.archive`) loaded into a store, so that ``dpnlab report``,
 ``dpnlab claims`` and the MLflow UI work again on a machine that never trained them (a fresh
-clone, a colleague's laptop). Bad input: one line, exit 2, and the store left untouched.
+clone, a colleague's laptop). Importing is idempotent and order-independent: each run is kept
+once, as its best copy (identity and order: :mod:`dpnlab.archive`). Bad input (a damaged
+archive, a store that is no MLflow store): one line, exit 2, and the store left as it was.
 """
 
 from __future__ import annotations
 
+import sqlite3
 import sys
 from pathlib import Path
 
@@ -34,10 +37,32 @@ def parse_args(argv: list[str]) -> tuple[str | None, list[Path]]:
     for folder in folders:
         if not folder.is_dir():
             raise ConfigError(f"import: no folder {folder}")
-    db = sqlite_path(resolve_uri(uri))
-    if db is not None and db.parent.exists() and not db.parent.is_dir():
-        raise ConfigError(f"tracking.uri: {db.parent} is not a folder")
+    check_store(resolve_uri(uri))
     return uri, folders
+
+
+def check_store(uri: str) -> None:
+    """A sqlite store that exists must be an MLflow store: MLflow would otherwise add its tables
+    to someone else's database, or fail with a traceback on a damaged file (read-only check)."""
+    db = sqlite_path(uri)
+    if db is None:
+        return
+    if db.parent.exists() and not db.parent.is_dir():
+        raise ConfigError(f"tracking.uri: {db.parent} is not a folder")
+    if db.is_dir():
+        raise ConfigError(f"tracking.uri: {db} is a folder, not a sqlite file")
+    if not db.is_file() or db.stat().st_size == 0:
+        return
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+        try:
+            tables = {r[0] for r in con.execute("select name from sqlite_master where type='table'")}
+        finally:
+            con.close()
+    except sqlite3.Error as err:
+        raise ConfigError(f"tracking.uri: {db} is not a sqlite database ({err})") from None
+    if not {"runs", "alembic_version"} <= tables:
+        raise ConfigError(f"tracking.uri: {db} is a sqlite database but not an MLflow store (no runs table)")
 
 
 def main(argv: list[str]) -> int:
@@ -47,7 +72,7 @@ def main(argv: list[str]) -> int:
     except ConfigError as err:
         print(f"dpnlab: error: {err}", file=sys.stderr)
         return 2
-    rows = [{"folder": str(f), "imported": n, "already there": k} for f, n, k in done]
-    columns = ["folder", "imported", "already there"]
+    columns = ["folder", "imported", "replaced", "not imported"]   # not imported: as good a copy is there
+    rows = [dict(zip(columns, (str(f), n, r, k))) for f, n, r, k in done]
     console.console.print(console.table(f"import into {resolve_uri(uri)}", rows, columns))
     return 0
