@@ -1,58 +1,39 @@
 """The rules that give a claim of :mod:`dpnlab.claims` its verdict, and the claim's shape.
 
-Each rule is a pure function of one *context* of the report's summary DataFrame
-(:func:`dpnlab.report_data.summarize`: one row per line, with ``<stat>_mean/_ci_low/_ci_high``
-and ``seeds``) and a :class:`Claim`; it returns a :class:`Result`, or ``None`` when the context
-holds no pair it can judge. Kept apart from the table of claims so that the paper's claims read
-as data and the rules are tested on hand-made summaries (``tests/test_claims.py``).
+Each rule is a pure function of one *context* of the claims' summary DataFrame
+(:func:`dpnlab.report_data.claim_summary`: one row per line, with each ended seed's score of
+every statistic, ``<stat>_values``, and whether it diverged) and a :class:`Claim`; it returns a
+:class:`Result`, or ``None`` when the context holds no pair it can judge. Kept apart from the
+table of claims so that the paper's claims read as data and the rules are tested on hand-made
+summaries (``tests/test_claims.py``); the statistics are :mod:`dpnlab.verdict_stats`.
+
+Every rule can say "does not hold": a verdict is one of :data:`VERDICTS`, computed twice: with
+the diverged seeds scored (the verdict) and on the finished seeds alone (``survivors``, beside).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import pandas as pd
+from scipy import stats as sps
+
+from dpnlab.verdict_stats import ALPHA, Difference, contrast, decide, difference, holm, mean_interval, relation
 
 Line = tuple[str, str]                                 # (algo, init); "*" matches any
 CONTEXT = ("experiment", "task", "n_dof", "variant")   # one budget of one experiment
+MIN_SEEDS = 5                                          # seeds a line needs for a decided verdict
 LARGE_ETA = 10.0                                       # "very large η" (the paper's grid ends at 20)
 ETA_RANGE = (0.01, 0.3)                                # "in a suitable range, i.e. [0.01, 0.3]"
-STATS = {"final_train": "train/avg_reward, final (at the common last iteration)",
-         "train_auc": "train/avg_reward, mean over iterations (area under the learning curve)",
-         "bellman": "bellman_error, mean over iterations 1-15"}
-BESIDE = ("final_train", "final_eval", "outcome_train", "success_train")   # shown, never judged on
-
-RULES_TEXT = {
-    "compare": "A vs B on the claim's statistic, per pair of lines (a in A, b in B): **above** when a's 95 % "
-               "interval lies wholly above b's (a.ci_low > b.ci_high), **below** when wholly below, **level** when "
-               "they overlap; **too few seeds** when a line has fewer than 2 finished seeds (no interval); "
-               "**diverged** when a line has no finished seed and diverged runs. One verdict for the claim when "
-               "every pair agrees, else **mixed** (the pairs listed). Lines at the task's paper η (1) only. A claim "
-               "on both halves of a split (Fig. 9: with and without demos) also gets a **not measured** row for each "
-               "half an experiment with a verdict lacks, naming the missing line.",
-    "dof_trend": "gap(n) = mean of A's final means − mean of B's final means at n DOF, per budget "
-                 "(U, samples) across experiments; **grows** when the gap rises at every step to more DOF, "
-                 "**shrinks** when it falls at every step, **mixed** otherwise; **not measured** with fewer "
-                 "than 2 DOF values holding both A and B.",
-    "eta_trend": f"per algorithm, the η values in [{ETA_RANGE[0]}, {ETA_RANGE[1]}] with finished seeds, their "
-                 "mean train reward over iterations (learning speed): **increasing** when it rises at every step "
-                 "to a larger η, **decreasing** when it falls at every step, **mixed** otherwise; **not "
-                 "measured** with fewer than 2 such η.",
-    "by_u": "the `compare` rule at each U (epochs per target update) where A has lines at two U or more, "
-            "across experiments of one task, DOF, sample budget and otherwise equal config; B's lines at the "
-            "same U, and B's per-env-step lines (learn.epochs unused) at every U; of two rows of one line at "
-            "one U the one with more seeds. A pair of lines is decided at a U when its relation there is "
-            "above, below or level; its undecided pairs (too few seeds, diverged, not measured) are left out "
-            "of that U and named. **<v> at every U** when every pair of lines has one relation at every U "
-            "where it is decided (v: that relation, or **mixed** when the pairs differ), **changes with U** "
-            "when a pair has two, **too few seeds** when no pair is decided at 2 U or more (the undecided "
-            "U are listed in the note).",
-    "diverges": f"per algorithm, share of diverged runs at the largest η ≥ {LARGE_ETA:g} in the store against the "
-                "share at η ≤ 1: **diverged** when the large-η share is above 0 and above the η ≤ 1 share, **no "
-                f"divergence** otherwise; **not measured** without a run at η ≥ {LARGE_ETA:g}.",
-}
-
+SHOWN = {"final_train": "final", "last_train": "last", "train_auc": "auc"}   # per-seed means shown beside
+BESIDE = ("final_eval", "outcome_train", "success_train")                    # summary means, never judged on
+HOLDS, FAILS, NOT_SHOWN, FEW, NOT_MEASURED, CHANGES = (
+    "holds", "does not hold", "not shown", "too few seeds", "not measured", "changes with U")
+VERDICTS = (HOLDS, FAILS, CHANGES, NOT_SHOWN, FEW, NOT_MEASURED)
+OPPOSITE = {"above": "below", "below": "above"}
 
 @dataclass(frozen=True)
 class Claim:
@@ -62,15 +43,27 @@ class Claim:
     task: str
     a: tuple[Line, ...]
     b: tuple[Line, ...] | None        # None: every other line of the context; (): none (trend rules)
-    stat: str                         # a key of STATS: the summary columns <stat>_mean/_ci_low/_ci_high
+    stat: str                         # a key of claims.STATS: the summary column <stat>_values
     rule: str                         # a key of RULES
-    expect: str                       # the verdict that means the paper's claim holds
+    expect: str                       # compare, by_u: "above" or "below", the paper's direction of A against B
     context: tuple[str, ...] = CONTEXT
     eta: float | None = 1.0           # compare lines at this η (None: every η)
     split: tuple[str, tuple[str, ...]] | None = None   # a context key and the values the claim speaks of
+    not_b: tuple[str, ...] = ()       # algorithms never in b (b=None): a baseline that does not learn
 
 
-# ---------------------------------------------------------------------------------- helpers
+@dataclass
+class Result:
+    verdict: str
+    numbers: str = ""
+    pairs: str = ""
+    beside: str = ""
+    note: str = ""
+    used: pd.DataFrame | None = None
+    survivors: str = ""               # the verdict on the finished seeds alone
+
+
+# ---------------------------------------------------------------------------------- lines
 def _matches(row, line: Line) -> bool:
     return line[0] in ("*", row["algo"]) and line[1] in ("*", row["init"])
 
@@ -82,11 +75,13 @@ def pick(rows: pd.DataFrame, lines: tuple[Line, ...] | None, exclude: pd.DataFra
 
 
 def sides(rows: pd.DataFrame, claim: Claim) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """The claim's ``a`` and ``b`` lines among ``rows``, at the claim's η (``b=None``: every other line)."""
+    """The claim's ``a`` and ``b`` lines among ``rows``, at the claim's η (``b=None``: every other
+    line but the algorithms of ``not_b``)."""
     if claim.eta is not None:
         rows = rows[rows["eta"] == claim.eta]
     a = pick(rows, claim.a)
-    return a, pick(rows, claim.b, exclude=a)
+    b = pick(rows, claim.b, exclude=a)
+    return a, b[~b["algo"].isin(claim.not_b)] if claim.not_b else b
 
 
 def label(r, with_u: bool = False) -> str:
@@ -105,64 +100,132 @@ def _num(v, fmt: str = "+.3f") -> str:
     return "n/a" if v is None or pd.isna(v) else format(float(v), fmt)
 
 
-def stat_text(r, stat: str, with_u: bool = False) -> str:
-    ci = "" if pd.isna(r.get(f"{stat}_ci_low")) else f" [{_num(r[f'{stat}_ci_low'])}, {_num(r[f'{stat}_ci_high'])}]"
-    return f"{label(r, with_u)} {_num(r.get(f'{stat}_mean'))}{ci}"
+def diverged_flags(r) -> np.ndarray:
+    flags = r.get("seed_diverged")
+    return np.asarray(flags if isinstance(flags, tuple) else (), dtype=bool)
+
+
+def values(r, stat: str, scored: bool = True) -> np.ndarray:
+    """A line's per-seed values of ``stat`` (finite ones): every ended seed, or (``scored=False``)
+    the finished ones alone."""
+    v = r.get(f"{stat}_values")
+    v = np.asarray(v if isinstance(v, tuple) else (), dtype=float)
+    if not scored:
+        v = v[~diverged_flags(r)]
+    return v[np.isfinite(v)]
+
+
+def unstable(r) -> bool:
+    flags = diverged_flags(r)
+    return len(flags) >= MIN_SEEDS and 2 * int(flags.sum()) > len(flags)
+
+
+def seeds_text(r, with_u: bool = False) -> str:
+    """"ddpn 2 of 3": finished seeds of the ended ones (finished + diverged)."""
+    flags = diverged_flags(r)
+    return f"{label(r, with_u)} {len(flags) - int(flags.sum())} of {len(flags)}"
+
+
+def line_text(r, stat: str, with_u: bool = False) -> str:
+    """"ddpn -0.706 [-0.81, -0.60] (-0.712, -0.700, -0.805†)": the mean over scored seeds, its
+    t interval and the seeds' values in seed order († diverged, scored by its last finite values)."""
+    v = r.get(f"{stat}_values")
+    v = v if isinstance(v, tuple) else ()
+    seeds = ", ".join(_num(x) + ("†" if d else "") for x, d in zip(v, diverged_flags(r)))
+    fin = values(r, stat)
+    lo, hi = mean_interval(fin)
+    ci = "" if pd.isna(lo) else f" [{_num(lo)}, {_num(hi)}]"
+    return f"{label(r, with_u)} {_num(fin.mean() if len(fin) else np.nan)}{ci} ({seeds or 'no seed'})"
+
+
+def lines_text(rows: pd.DataFrame, stat: str, with_u: bool = False) -> str:
+    return "; ".join(line_text(r, stat, with_u) for _, r in rows.iterrows())
 
 
 def beside_text(rows: pd.DataFrame, stat: str, with_u: bool = False) -> str:
+    """Per line, the other per-seed statistics' means and the summary's eval and outcomes."""
     out = []
     for _, r in rows.iterrows():
-        parts = []
+        parts = [f"{name} {_num(values(r, s).mean() if len(values(r, s)) else np.nan, '.3g')}"
+                 for s, name in SHOWN.items() if s != stat]
         for s in BESIDE:
-            if s == stat:
-                continue
-            name = {"final_train": "train", "final_eval": "eval",
-                    "outcome_train": f"train {r.get('outcome', 'outcome')}", "success_train": "train success"}[s]
+            name = {"final_eval": "eval", "outcome_train": f"train {r.get('outcome', 'outcome')}",
+                    "success_train": "train success"}[s]
             parts.append(f"{name} {_num(r.get(f'{s}_mean'), '.3g')}")
         out.append(f"{label(r, with_u)}: {', '.join(parts)}")
     return "; ".join(out)
 
 
-def _diverged_note(rows: pd.DataFrame) -> str:
-    """The note "ddpn: 1 of 2 runs diverged", counted over the runs that have ended: a run still
-    going has not diverged yet, so it is named apart ("(1 still running)") rather than counted."""
+def diverged_note(rows: pd.DataFrame, with_u: bool = False) -> str:
+    """"ddpn: 1 of 3 runs diverged", counted over the runs that have ended: a run still going has
+    not diverged yet, so it is named apart ("(1 still running)"); "unstable" past half."""
     def one(r) -> str:
         going = int(r.get("running", 0))
-        return (f"{label(r)}: {int(r['diverged'])} of {int(r['runs']) - going} runs diverged"
-                + (f" ({going} still running)" if going else ""))
-    return "; ".join(one(r) for _, r in rows.iterrows() if r.get("diverged", 0))
+        flags = diverged_flags(r)
+        return (f"{label(r, with_u)}: {int(flags.sum())} of {len(flags)} runs diverged"
+                + (" (unstable)" if unstable(r) else "") + (f" ({going} still running)" if going else ""))
+    return "; ".join(one(r) for _, r in rows.iterrows() if diverged_flags(r).any() or r.get("diverged", 0))
 
 
-def relation(a, b, stat: str) -> str:
-    """The pairwise rule (see RULES_TEXT['compare']) on two summary rows."""
-    for r in (a, b):
-        if r["seeds"] == 0 and r.get("diverged", 0):
-            return "diverged"
-    if a["seeds"] < 2 or b["seeds"] < 2:
-        return "too few seeds"
-    alo, ahi, blo, bhi = (a[f"{stat}_ci_low"], a[f"{stat}_ci_high"], b[f"{stat}_ci_low"], b[f"{stat}_ci_high"])
-    if any(pd.isna(v) for v in (alo, ahi, blo, bhi)):
-        return "not measured"
-    if alo > bhi:
-        return "above"
-    if ahi < blo:
-        return "below"
-    return "level"
+# ---------------------------------------------------------------------------------- pairs
+@dataclass(frozen=True)
+class Pair:
+    x: str
+    y: str
+    d: Difference
+    rel: str          # above, below, level, too few seeds, not measured
+    where: str = ""   # "U=3" in a scan
 
 
-def _pair_text(pairs, sep: str = ", ") -> str:
-    """(a line, b line, relation) triples as "ddpn above dqn, dpn level dqn"."""
-    return sep.join(f"{x} {rel} {y}" for x, y, rel in pairs)
+def judge(pairs: list[tuple], stat: str, scored: bool = True, with_u: bool = False) -> list[Pair]:
+    """``pairs``: (a row, b row[, where]); each pair's difference, the testable ones (both lines
+    with :data:`MIN_SEEDS` values) decided together (:func:`dpnlab.verdict_stats.decide`)."""
+    diffs, tested, status = [], [], []
+    for ra, rb, *_ in pairs:
+        a, b = values(ra, stat, scored), values(rb, stat, scored)
+        diffs.append(difference(a, b))
+        ok = len(a) >= MIN_SEEDS and len(b) >= MIN_SEEDS
+        tested.append(ok)
+        status.append("" if ok else NOT_MEASURED if not len(a) or not len(b) else FEW)
+    return [Pair(label(p[0], with_u), label(p[1], with_u), d, d.relation or s, p[2] if len(p) > 2 else "")
+            for p, d, s in zip(pairs, decide(diffs, tested), status)]
 
 
-@dataclass
-class Result:
-    verdict: str
-    numbers: str = ""
-    beside: str = ""
-    note: str = ""
-    used: pd.DataFrame | None = None
+def p_text(p: float) -> str:
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def pair_text(p: Pair) -> str:
+    d = p.d
+    ci = "" if pd.isna(d.lo) else f" [{_num(d.lo)}, {_num(d.hi)}]"
+    test = "" if pd.isna(d.p_holm) else f", p {p_text(d.p)}, Holm {p_text(d.p_holm)}"
+    return f"{p.x} − {p.y} {_num(d.diff)}{ci}, P(A>B) {_num(d.poi, '.2f')}{test}: {p.rel}"
+
+
+def outcome(rels: list[str], expect: str, shaky: bool = False) -> str:
+    """A claim's verdict from its pairs' relations (see RULES_TEXT['compare'])."""
+    if shaky or OPPOSITE[expect] in rels:
+        return FAILS
+    if NOT_MEASURED in rels:
+        return NOT_MEASURED
+    if FEW in rels:
+        return FEW
+    return HOLDS if rels and all(r == expect for r in rels) else NOT_SHOWN
+
+
+def _why(verdict: str, checked: list[Pair], shaky: list[str], expect: str, rows: pd.DataFrame, stat: str,
+         with_u: bool = False) -> str:
+    """The note that says what a verdict rests on: the pairs against the claim, its unstable
+    lines, or the lines with too few seeds."""
+    if verdict in (FAILS, CHANGES):
+        against = [f"{p.x} {p.rel} {p.y}" + (f" at {p.where}" if p.where else "") for p in checked
+                   if p.rel == OPPOSITE[expect]]
+        return "; ".join([*(f"{x} unstable: the claim needs it {expect}" for x in shaky), *against])
+    if verdict == NOT_MEASURED:
+        return "no value of the statistic: " + ", ".join(label(r, with_u) for _, r in rows.iterrows()
+                                                        if not len(values(r, stat)))
+    few = [seeds_text(r, with_u) for _, r in rows.iterrows() if 0 < len(values(r, stat)) < MIN_SEEDS]
+    return f"fewer than {MIN_SEEDS} seeds: {', '.join(few)}" if verdict == FEW and few else ""
 
 
 # ---------------------------------------------------------------------------------- rules
@@ -170,135 +233,176 @@ def rule_compare(rows: pd.DataFrame, claim: Claim) -> Result | None:
     a, b = sides(rows, claim)
     if not len(a) or not len(b):
         return None
-    pairs = {(label(ra), label(rb)): relation(ra, rb, claim.stat) for _, ra in a.iterrows() for _, rb in b.iterrows()}
-    found = set(pairs.values())
-    verdict = found.pop() if len(found) == 1 else "mixed"
+    pairs = [(ra, rb) for _, ra in a.iterrows() for _, rb in b.iterrows()]
+    shaky = [label(r) for _, r in a.iterrows() if unstable(r)]
+    checked = judge(pairs, claim.stat)
+    verdict = outcome([p.rel for p in checked], claim.expect, bool(shaky))
+    survivors = outcome([p.rel for p in judge(pairs, claim.stat, scored=False)], claim.expect)
     used = pd.concat([a, b])
-    note = [] if verdict != "mixed" else [_pair_text(((x, y, v) for (x, y), v in pairs.items()), "; ")]
-    note += [n for n in (_diverged_note(used),) if n]
-    return Result(verdict, "; ".join(stat_text(r, claim.stat) for _, r in used.iterrows()),
-                  beside_text(used, claim.stat), " | ".join(note), used)
+    note = [n for n in (_why(verdict, checked, shaky, claim.expect, used, claim.stat), diverged_note(used)) if n]
+    return Result(verdict, lines_text(used, claim.stat), "; ".join(map(pair_text, checked)),
+                  beside_text(used, claim.stat), " · ".join(note), used, survivors)
 
 
 def _one_per_line(rows: pd.DataFrame) -> pd.DataFrame:
     """Of several rows of one line (one config run in two experiments), the one with most seeds."""
-    return rows.sort_values("seeds", ascending=False, kind="stable").drop_duplicates(["algo", "init", "eta"])
+    n = rows["seed_diverged"].map(lambda f: len(f) if isinstance(f, tuple) else 0) if len(rows) else []
+    return (rows.assign(_n=n).sort_values("_n", ascending=False, kind="stable")
+            .drop_duplicates(["algo", "init", "eta"]).drop(columns="_n").sort_index())
 
 
-DECIDED = ("above", "below", "level")   # a pair's relation that says something; the rest are undecided
+def _scan_verdict(checked: list[Pair], expect: str, shaky: bool) -> str:
+    """A U scan's verdict from its pairs (``where`` = the U), see RULES_TEXT['by_u']."""
+    seen: dict[tuple[str, str], set[str]] = {}
+    at: dict[tuple[str, str], int] = {}
+    for p in checked:
+        if p.rel in ("above", "below", "level"):
+            seen.setdefault((p.x, p.y), set()).add(p.rel)
+            at[(p.x, p.y)] = at.get((p.x, p.y), 0) + 1
+    if any({"above", "below"} <= rels for rels in seen.values()):
+        return CHANGES
+    if shaky or any(OPPOSITE[expect] in rels for rels in seen.values()):
+        return FAILS
+    if not at or max(at.values()) < 2:
+        return FEW
+    return HOLDS if all(rels == {expect} for rels in seen.values()) else NOT_SHOWN
 
 
 def rule_by_u(rows: pd.DataFrame, claim: Claim) -> Result | None:
-    """:func:`rule_compare` at each U of a scan (see RULES_TEXT['by_u']).
+    """The `compare` test at each U of a scan (see RULES_TEXT['by_u']).
 
     The scan's question is whether a pair of lines keeps its relation from one U to another, so it
-    is answered pair by pair, on the U where that pair is decided: a line with one finished seed at
-    one U leaves its own pairs out there, it does not make the whole U "mixed" (which would read
-    as a change with U that no two numbers show)."""
+    is answered pair by pair, on the U where that pair is tested: a line with too few seeds at one
+    U leaves its own pairs out there, it does not make the whole U undecided. Every pair at every
+    U is one Holm family, so pure noise reads "changes with U" at most ALPHA of the time."""
     a_all, b_all = sides(rows, claim)
     us = sorted({float(u) for u in a_all["epochs"].dropna()}) if len(a_all) else []
     if len(us) < 2 or not len(b_all):
         return None
     free_mask = b_all["per_step"].fillna(False).astype(bool) if "per_step" in b_all else pd.Series(False, b_all.index)
     free = _one_per_line(b_all[free_mask])
-    cells, used = [], [free]
+    cells, pairs, used, shaky = [], [], [free], []
     for u in us:
         a = _one_per_line(a_all[a_all["epochs"] == u])
         b_u = _one_per_line(b_all[~free_mask & (b_all["epochs"] == u)])
         b = pd.concat([b_u, free])
         if not len(a) or not len(b):
             continue
-        pairs = tuple((label(ra), label(rb), relation(ra, rb, claim.stat)) for _, ra in a.iterrows()
-                      for _, rb in b.iterrows())
-        known = tuple(p for p in pairs if p[2] in DECIDED)
-        left = tuple(p for p in pairs if p[2] not in DECIDED)
-        found = {rel for *_, rel in (known or pairs)}
-        cells.append((u, found.pop() if len(found) == 1 else "mixed", known, left, pd.concat([a, b_u])))
+        pairs += [(ra, rb, f"U={u:g}") for _, ra in a.iterrows() for _, rb in b.iterrows()]
+        shaky += [label(r, True) for _, r in a.iterrows() if unstable(r)]
+        cells.append((u, pd.concat([a, b_u])))
         used += [a, b_u]
     if len(cells) < 2:
         return None
-    seen: dict[tuple[str, str], list[str]] = {}   # a pair of lines -> its relation at each U it is decided
-    for _, _, known, _, _ in cells:
-        for x, y, rel in known:
-            seen.setdefault((x, y), []).append(rel)
-    if not seen or max(map(len, seen.values())) < 2:
-        verdict = "too few seeds"
-    elif any(len(set(rels)) > 1 for rels in seen.values()):
-        verdict = "changes with U"
-    else:
-        rels = {rel for rels in seen.values() for rel in rels}
-        verdict = f"{rels.pop() if len(rels) == 1 else 'mixed'} at every U"
-
-    def cell_text(v: str, known: tuple, left: tuple) -> str:
-        text = "mixed: " + _pair_text(known) if v == "mixed" and known else v
-        return text + (f"; left out: {_pair_text(left)}" if known and left else "")
-    stats = lambda g: "; ".join(stat_text(r, claim.stat, True) for _, r in g.iterrows())
-    numbers = [f"U={u:g}: {cell_text(v, known, left)} ({stats(g)})" for u, v, known, left, g in cells]
+    checked = judge(pairs, claim.stat, with_u=False)
+    verdict = _scan_verdict(checked, claim.expect, bool(shaky))
+    survivors = _scan_verdict(judge(pairs, claim.stat, scored=False), claim.expect, False)
+    numbers = [f"U={u:g}: {lines_text(g, claim.stat, True)}" for u, g in cells]
     if len(free):
-        numbers.append(f"per env step, every U: {'; '.join(stat_text(r, claim.stat) for _, r in free.iterrows())}")
+        numbers.append(f"per env step, every U: {lines_text(free, claim.stat)}")
     all_used = pd.concat(used)
-    note = [f"U={u:g} {v}, left out" for u, v, known, _, _ in cells if not known]
-    note += [f"U={u:g} pairs left out: {_pair_text(left)}" for u, _, known, left, _ in cells if known and left]
-    note += [n for n in (_diverged_note(all_used),) if n]
-    return Result(verdict, "; ".join(numbers), beside_text(all_used, claim.stat, True), " | ".join(note), all_used)
-
-
-def _steps(values: list[float]) -> str:
-    ups = [y > x for x, y in zip(values, values[1:])]
-    downs = [y < x for x, y in zip(values, values[1:])]
-    return "rises" if all(ups) else "falls" if all(downs) else "mixed"
+    note = [_why(verdict, checked, shaky, claim.expect, all_used, claim.stat, True)]
+    for why in (FEW, NOT_MEASURED):
+        left = [f"{p.where} {p.x} − {p.y}" for p in checked if p.rel == why]
+        note += [f"left out ({why}): {', '.join(left)}"] if left else []
+    note.append(diverged_note(all_used, True))
+    return Result(verdict, "; ".join(numbers), "; ".join(f"{p.where}: {pair_text(p)}" for p in checked),
+                  beside_text(all_used, claim.stat, True), " · ".join(n for n in note if n), all_used, survivors)
 
 
 def rule_dof_trend(rows: pd.DataFrame, claim: Claim) -> Result | None:
     rows = rows[rows["eta"] == claim.eta] if claim.eta is not None else rows
-    gaps, used = [], []
+    cells = []
     for n_dof, g in rows.groupby("n_dof", sort=True):
-        a, b = pick(g, claim.a), pick(g, claim.b)
-        ma, mb = a[f"{claim.stat}_mean"].dropna(), b[f"{claim.stat}_mean"].dropna()
-        if len(ma) and len(mb):
+        a, b = _one_per_line(pick(g, claim.a)), _one_per_line(pick(g, claim.b))
+        if len(a) and len(b):
             exps = ", ".join(sorted(set(g["experiment"].astype(str)))) if "experiment" in g else ""
-            gaps.append((int(n_dof), float(ma.mean() - mb.mean()), exps))
-            used.append(pd.concat([a, b]))
-    if not used:
+            cells.append((int(n_dof), a, b, exps))
+    if not cells:
         return None
-    numbers = "; ".join(f"{n} DOF: gap {_num(v)} ({e})" for n, v, e in gaps)
-    if len(gaps) < 2:
-        return Result("not measured", numbers, note="one DOF only", used=pd.concat(used))
-    trend = _steps([v for _, v, _ in gaps])
-    verdict = {"rises": "grows", "falls": "shrinks"}.get(trend, "mixed")
-    all_used = pd.concat(used)
-    return Result(verdict, numbers, beside_text(all_used, claim.stat), _diverged_note(all_used), all_used)
+    used = pd.concat([pd.concat([a, b]) for _, a, b, _ in cells])
+
+    def gap(cell, scored=True, sign=1.0):
+        _, a, b, _ = cell
+        groups = [values(r, claim.stat, scored) for _, r in a.iterrows()] + [
+            values(r, claim.stat, scored) for _, r in b.iterrows()]
+        return groups, [sign / len(a)] * len(a) + [-sign / len(b)] * len(b)
+
+    def text(cell):
+        est, lo, hi, _ = contrast(*gap(cell))
+        ci = "" if pd.isna(lo) else f" [{_num(lo)}, {_num(hi)}]"
+        return f"{cell[0]} DOF: gap {_num(est)}{ci} ({cell[3]}: {lines_text(pd.concat(cell[1:3]), claim.stat)})"
+    numbers = "; ".join(map(text, cells))
+    if len(cells) < 2:
+        return Result(NOT_MEASURED, numbers, note="one DOF only", used=used)
+
+    def steps(scored: bool):
+        out = []
+        for lo_cell, hi_cell in zip(cells, cells[1:]):
+            g_hi, c_hi = gap(hi_cell, scored)
+            g_lo, c_lo = gap(lo_cell, scored, -1.0)
+            est, lo, hi, p = contrast(g_hi + g_lo, c_hi + c_lo)
+            few = any(len(v) < MIN_SEEDS for v in g_hi + g_lo)
+            out.append((f"{lo_cell[0]}→{hi_cell[0]} DOF", est, lo, hi, math.nan if few else p))
+        adj = holm([s[4] for s in out])
+        rels = [FEW if pd.isna(q) else relation(s[1], q) for s, q in zip(out, adj)]
+        return out, adj, rels
+    out, adj, rels = steps(True)
+    shaky = [label(r) for _, a, _, _ in cells for _, r in a.iterrows() if unstable(r)]
+    verdict = outcome(rels, "above", bool(shaky))
+    survivors = outcome(steps(False)[2], "above")
+    word = {"above": "grows", "below": "shrinks", "level": "level"}
+    pairs = "; ".join(f"{w}: change of the gap {_num(e)}" + ("" if pd.isna(lo) else f" [{_num(lo)}, {_num(hi)}]")
+                      + ("" if pd.isna(q) else f", p {p_text(p)}, Holm {p_text(q)}") + f": {word.get(r, r)}"
+                      for (w, e, lo, hi, p), q, r in zip(out, adj, rels))
+    note = [f"{x} unstable: the claim needs its lead" for x in shaky] + [diverged_note(used)]
+    return Result(verdict, numbers, pairs, beside_text(used, claim.stat), " · ".join(n for n in note if n), used,
+                  survivors)
 
 
 def rule_eta_trend(rows: pd.DataFrame, claim: Claim) -> Result | None:
     a = pick(rows, claim.a)
     if a["eta"].nunique() < 2:   # a context of one η is no η experiment
         return None
-    inside = a[(a["eta"] >= ETA_RANGE[0]) & (a["eta"] <= ETA_RANGE[1]) & (a["seeds"] > 0)].sort_values("eta")
-    numbers = "; ".join(f"η={r['eta']:g}: {_num(r[f'{claim.stat}_mean'])} ({int(r['seeds'])} seeds)"
-                        for _, r in inside.iterrows())
+    has = a["seed_diverged"].map(lambda f: isinstance(f, tuple) and len(f) > 0)
+    inside = a[(a["eta"] >= ETA_RANGE[0]) & (a["eta"] <= ETA_RANGE[1]) & has].sort_values("eta")
+    numbers = lines_text(inside, claim.stat)
+    outside = sorted({float(e) for e in a["eta"] if not ETA_RANGE[0] <= e <= ETA_RANGE[1]})
+    off = f"η outside [{ETA_RANGE[0]}, {ETA_RANGE[1]}], not judged: {', '.join(f'{e:g}' for e in outside)}"
     if len(inside) < 2:
-        return Result("not measured", numbers, note=f"fewer than 2 η in [{ETA_RANGE[0]}, {ETA_RANGE[1]}]", used=a)
-    trend = _steps(inside[f"{claim.stat}_mean"].tolist())
-    verdict = {"rises": "increasing", "falls": "decreasing"}.get(trend, "mixed")
-    return Result(verdict, numbers, beside_text(inside, claim.stat), _diverged_note(inside), inside)
+        return Result(NOT_MEASURED, numbers, note=f"fewer than 2 η in [{ETA_RANGE[0]}, {ETA_RANGE[1]}]", used=a)
+    rs = [r for _, r in inside.iterrows()]
+    pairs = list(zip(rs[1:], rs[:-1]))     # (larger η, smaller η)
+    checked = judge(pairs, claim.stat)
+    shaky = [label(r) for r in rs[1:] if unstable(r)]
+    verdict = outcome([p.rel for p in checked], "above", bool(shaky))
+    survivors = outcome([p.rel for p in judge(pairs, claim.stat, scored=False)], "above")
+    note = [_why(verdict, checked, shaky, "above", inside, claim.stat), off if outside else "", diverged_note(inside)]
+    return Result(verdict, numbers, "; ".join(map(pair_text, checked)), beside_text(inside, claim.stat),
+                  " · ".join(n for n in note if n), inside, survivors)
 
 
 def rule_diverges(rows: pd.DataFrame, claim: Claim) -> Result | None:
     a = pick(rows, claim.a)
     if a["eta"].nunique() < 2:
         return None
-    share = lambda g: (int(g["diverged"].sum()), int(g["runs"].sum()))
+    def share(g: pd.DataFrame) -> tuple[int, int]:
+        flags = [f for f in g["seed_diverged"] if isinstance(f, tuple)]
+        return sum(map(sum, flags)), sum(map(len, flags))
     large = a[a["eta"] >= LARGE_ETA]
     small = a[a["eta"] <= 1.0]
     ds, ns = share(small)
     if not len(large):
-        return Result("not measured", f"η ≤ 1: {ds}/{ns} diverged", note=f"no run at η ≥ {LARGE_ETA:g}", used=a)
+        return Result(NOT_MEASURED, f"η ≤ 1: {ds} of {ns} diverged", note=f"no run at η ≥ {LARGE_ETA:g}", used=a)
     top = large[large["eta"] == large["eta"].max()]
     dl, nl = share(top)
-    verdict = "diverged" if dl > 0 and dl / nl > (ds / ns if ns else 0.0) else "no divergence"
-    numbers = f"η={top['eta'].iloc[0]:g}: {dl}/{nl} diverged; η ≤ 1: {ds}/{ns} diverged"
-    return Result(verdict, numbers, beside_text(top, claim.stat), "", pd.concat([top, small]))
+    numbers = f"η={top['eta'].iloc[0]:g}: {dl} of {nl} diverged; η ≤ 1: {ds} of {ns} diverged"
+    if nl < MIN_SEEDS or ns < MIN_SEEDS:
+        return Result(FEW, numbers, "", beside_text(top, claim.stat), "", pd.concat([top, small]), "—")
+    p = float(sps.fisher_exact([[dl, nl - dl], [ds, ns - ds]], alternative="greater").pvalue)
+    verdict = HOLDS if p < ALPHA else FAILS if dl == 0 else NOT_SHOWN
+    return Result(verdict, numbers, f"Fisher's exact p {p_text(p)}", beside_text(top, claim.stat), "",
+                  pd.concat([top, small]), "—")
 
 
 RULES: dict[str, Callable[[pd.DataFrame, Claim], Result | None]] = {

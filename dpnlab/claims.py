@@ -1,10 +1,10 @@
-"""The paper's claims as data, and their evaluation over a summary's contexts (issue 15 item 5).
+"""The paper's claims as data, and their evaluation over a summary's contexts.
 
 A claim is one row of :data:`CLAIMS`: which figure, the lines it compares (``a`` against ``b``,
 each an (algo, init) pair, ``*`` = any), the summary statistic it is judged on (the paper's own
 metric for that figure), the rule, and the direction the paper reports. The rules
 (:mod:`dpnlab.claim_rules`) are pure functions on the report's summary DataFrame
-(:func:`dpnlab.report_data.summarize` with the experiment as a group key), so they are tested
+(:func:`dpnlab.report_data.claim_summary` with the experiment as a group key), so they are tested
 without MLflow; :mod:`dpnlab.commands.claims` reads the store and writes ``claims.md`` /
 ``claims.csv``.
 
@@ -20,12 +20,79 @@ from __future__ import annotations
 
 import pandas as pd
 
-from dpnlab.claim_rules import CONTEXT, RULES, STATS, Claim, Line, Result, label, sides
-from dpnlab.report_data import without_u
+from dpnlab.claim_rules import (
+    CHANGES,
+    CONTEXT,
+    ETA_RANGE,
+    FAILS,
+    FEW,
+    HOLDS,
+    LARGE_ETA,
+    MIN_SEEDS,
+    NOT_MEASURED,
+    NOT_SHOWN,
+    RULES,
+    Claim,
+    Line,
+    Result,
+    seeds_text,
+    sides,
+)
+from dpnlab.report_data import BELLMAN_ITERATIONS, FINAL_K, without_u
+from dpnlab.verdict_stats import ALPHA
 
 DPNS: tuple[Line, ...] = (("ddpn", "none"), ("dpn", "none"))
 DQNS: tuple[Line, ...] = (("dueling_dqn", "none"), ("dqn", "none"))
 U_SCAN = ("task", "n_dof", "samples", "variant_but_u")  # the cells of a U scan, across experiments
+NOT_LEARNING = ("random",)                              # a level to beat, not a baseline of "only DDPN ..."
+STATS = {"final_train": f"train/avg_reward, final: mean of the last {FINAL_K} iterations per seed",
+         "train_auc": "train/avg_reward, area under the learning curve over samples / the samples it spans",
+         "bellman": f"bellman_error, mean over iterations 1-{BELLMAN_ITERATIONS}"}
+
+_TEST = (f"Welch's two-sided t-test of mean(A) − mean(B) over the seeds, the pairs of one claim (row) corrected "
+         f"together by Holm; a pair is **above**/**below** only when its Holm-adjusted p < {ALPHA:g}, in the "
+         "direction of the difference, else **level** (no difference shown); shown per pair: the difference with "
+         "Welch's 95 % interval, P(A>B) (Mann-Whitney U / (n·m), ties ½), p and Holm's p")
+_SEEDS = (f"a line needs {MIN_SEEDS} scored seeds (finished + diverged) to be tested, else its pairs read **too few "
+          f"seeds** (numbers shown); a line of {MIN_SEEDS} or more seeds of which more than half diverged is "
+          "**unstable**")
+RULES_TEXT = {
+    "compare": f"A vs B on the claim's statistic, per pair of lines (a in A, b in B): {_TEST}. {_SEEDS}. The claim "
+               "**does not hold** when a pair is significantly in the opposite direction or an A line is unstable; "
+               "**holds** when every pair is in the paper's direction; **too few seeds** when a pair could not be "
+               "tested; **not shown** otherwise (a pair level). Lines at the task's paper η (1) only. A claim on "
+               "both halves of a split (Fig. 9: with and without demos) also gets a **not measured** row for each "
+               "half an experiment with a verdict lacks, naming the missing line.",
+    "dof_trend": "gap(n) = mean of A's line means − mean of B's line means at n DOF, per budget (U, samples) across "
+                 "experiments, with its Welch–Satterthwaite 95 % interval; per step to the next DOF the change of "
+                 f"the gap, Welch–Satterthwaite t-test, the steps Holm-corrected together (p < {ALPHA:g}): **holds** "
+                 "(grows) when the gap rises significantly at every step, **does not hold** when it falls "
+                 "significantly at one or an A line is unstable, **too few seeds** when a line has fewer than "
+                 f"{MIN_SEEDS} seeds, **not shown** otherwise; **not measured** with fewer than 2 DOF values "
+                 "holding both A and B.",
+    "eta_trend": f"per algorithm, the η values in [{ETA_RANGE[0]}, {ETA_RANGE[1]}] (the paper's words; on its grid "
+                 "0.01, 0.1, 0.5, 1.5, 3, 10, 20 that is 0.01 and 0.1) with scored seeds, learning speed = the "
+                 "claim's statistic; each step to the next larger η is a pair (A: the larger η) tested as in "
+                 "`compare`, the steps corrected together: **holds** (increasing) when every step is above, **does "
+                 "not hold** when one is below or a larger-η line is unstable, **too few seeds** when a step could "
+                 "not be tested, **not shown** otherwise; **not measured** with fewer than 2 such η.",
+    "by_u": "the `compare` test at each U (epochs per target update) where A has lines at two U or more, across "
+            "experiments of one task, DOF, sample budget and otherwise equal config, every pair at every U "
+            "corrected together by Holm; B's lines at the same U, and B's per-env-step lines (learn.epochs unused) "
+            "at every U; of two rows of one line at one U the one with more seeds. A pair that cannot be tested at "
+            "a U (too few seeds, not measured) is left out there and named. **changes with U** when a pair is "
+            "significantly above at one U and below at another; **does not hold** when a pair is significantly in "
+            "the opposite direction at a U or an A line is unstable; **holds** (the paper's direction at every U) "
+            "when every tested pair is in it at every U; **too few seeds** when no pair is tested at 2 U or more; "
+            "**not shown** otherwise.",
+    "diverges": f"per algorithm, diverged runs of the ended ones at the largest η ≥ {LARGE_ETA:g} in the store "
+                "against those at η ≤ 1, Fisher's exact test (one-sided: more at the large η): **holds** (diverged) "
+                f"when p < {ALPHA:g}, **does not hold** when no run of {MIN_SEEDS} or more at the large η diverged, "
+                f"**too few seeds** with fewer than {MIN_SEEDS} ended runs on a side, **not shown** otherwise; **not "
+                f"measured** without a run at η ≥ {LARGE_ETA:g}.",
+}
+
+
 
 
 CLAIMS: tuple[Claim, ...] = (
@@ -48,19 +115,19 @@ CLAIMS: tuple[Claim, ...] = (
           DPNS, (("dueling_dqn_episode", "none"), ("dqn_episode", "none")), "bellman", "compare", "below"),
     Claim("u_dpn_above_dqn", "5", "DPN/DDPN above DQN/DDQN, at every U of a U scan (the budget effect)",
           "reacher",
-          DPNS, DQNS, "final_train", "by_u", "above at every U", context=U_SCAN),
+          DPNS, DQNS, "final_train", "by_u", "above", context=U_SCAN),
     Claim("u_ddpn_ge_dpn", "5", "DDPN ≥ DPN, at every U of a U scan", "reacher",
-          (("ddpn", "none"),), (("dpn", "none"),), "final_train", "by_u", "above at every U", context=U_SCAN),
+          (("ddpn", "none"),), (("dpn", "none"),), "final_train", "by_u", "above", context=U_SCAN),
     Claim("u_fig7_lower_bellman", "7", "DPN/DDPN have a lower Bellman error than DQN/DDQN, at every U of a U scan",
           "reacher",
-          DPNS, DQNS, "bellman", "by_u", "below at every U", context=U_SCAN),
+          DPNS, DQNS, "bellman", "by_u", "below", context=U_SCAN),
     Claim("demo_speeds_learning", "5, 9, 11", "demonstrations (init=demo) speed learning", "*",
           (("*", "demo"),), (("*", "none"),), "train_auc", "compare", "above", context=(*CONTEXT, "algo")),
     Claim("fig9_ddpn_above_ddqn", "9", "DDPN above DDQN on the handkerchief (with and without demos)", "handkerchief",
           (("ddpn", "*"),), (("dueling_dqn", "*"),), "final_train", "compare", "above", context=(*CONTEXT, "init"),
           split=("init", ("demo", "none"))),
     Claim("fig11_only_ddpn_init_folds", "11", "only DDPN with init folds the t-shirt", "tshirt",
-          (("ddpn", "demo"),), None, "final_train", "compare", "above"),
+          (("ddpn", "demo"),), None, "final_train", "compare", "above", not_b=NOT_LEARNING),
 )
 
 
@@ -76,13 +143,14 @@ def _budget(used: pd.DataFrame) -> str:
             f"{vals('samples', lambda v: f'{v:.0f}')} samples")
 
 
-def _agrees(verdict: str, expect: str) -> str:
-    opposite = {"above": "below", "below": "above", "grows": "shrinks", "increasing": "decreasing",
-                "diverged": "no divergence", "above at every U": "below at every U",
-                "below at every U": "above at every U"}
-    if verdict == expect:
-        return "yes"
-    return "no" if opposite.get(expect) == verdict else "undecided"
+AGREES = {HOLDS: "yes", FAILS: "no", CHANGES: "no", NOT_SHOWN: "undecided", FEW: "undecided", NOT_MEASURED: "—"}
+
+
+def holds_when(claim: Claim) -> str:
+    """The claims table's "holds when", from the rule and the paper's direction."""
+    return {"compare": f"every pair A {claim.expect} B", "by_u": f"every pair A {claim.expect} B at every U",
+            "dof_trend": "A − B grows at every step to more DOF", "eta_trend": "each larger η above the smaller",
+            "diverges": "more runs diverge at the largest η than at η ≤ 1"}[claim.rule]
 
 
 def evaluate(summary: pd.DataFrame, claims: tuple[Claim, ...] = CLAIMS) -> pd.DataFrame:
@@ -106,7 +174,7 @@ def evaluate(summary: pd.DataFrame, claims: tuple[Claim, ...] = CLAIMS) -> pd.Da
         if not found:
             why = "no experiment of the selection holds these lines" + (
                 " at two η or more" if claim.rule in ("eta_trend", "diverges") else "")
-            out.append(_row(claim, Result("not measured", note=why), {}, None))
+            out.append(_row(claim, Result(NOT_MEASURED, note=why), {}, None))
     return pd.DataFrame(out)
 
 
@@ -133,7 +201,7 @@ def _missing_halves(claim: Claim, rows: pd.DataFrame, keys: list[str], done: lis
                        if not len(got) and ls]
             note = f"no {' and no '.join(lacking)} line ({key}={v}): this half of the claim is not run"
             used = pd.concat([a, b])
-            out.append(_row(claim, Result("not measured", note=note, used=used), ctx | {key: v}, used))
+            out.append(_row(claim, Result(NOT_MEASURED, note=note, used=used), ctx | {key: v}, used))
     return out
 
 
@@ -147,8 +215,7 @@ def _row(claim: Claim, res: Result, ctx: dict, used: pd.DataFrame | None) -> dic
             "task": ctx.get("task", claim.task), "n_dof": "" if n_dof is None or pd.isna(n_dof) else int(n_dof),
             "variant": ctx.get("variant", "") or "",
             "budget": _budget(used) if len(used) else "—",
-            "seeds": ", ".join(f"{label(r, claim.rule == 'by_u')} {int(r['seeds'])}" for _, r in used.iterrows())
+            "seeds": ", ".join(seeds_text(r, claim.rule == "by_u") for _, r in used.iterrows())
             if len(used) else "—",
-            "numbers": res.numbers, "beside": res.beside, "verdict": res.verdict,
-            "agrees": "—" if res.verdict == "not measured" else _agrees(res.verdict, claim.expect),
-            "note": res.note}
+            "numbers": res.numbers, "pairs": res.pairs, "beside": res.beside, "verdict": res.verdict,
+            "survivors": res.survivors or res.verdict, "agrees": AGREES[res.verdict], "note": res.note}

@@ -24,6 +24,13 @@ Intervals are percentile bootstrap 95 % intervals of the mean over seeds
 (:func:`scipy.stats.bootstrap`, fixed generator so a report is reproducible). rliable's
 stratified bootstrap was the first choice, but it pins ``arch < 8`` and arch 7 fails to
 import with pandas 3 (``deprecate_kwarg``), so it does not install cleanly here.
+
+- **Seed scores** (:func:`claim_summary`, what ``dpnlab claims`` judges on): per line, one value
+  per seed that ended (finished or diverged) of each of :data:`SEED_STATS`. "Final" is the mean
+  of the last :data:`FINAL_K` iterations, because one iteration is 5 exploring episodes; the
+  area under the curve is taken over samples. A diverged seed is scored, not dropped: its curve
+  is held at its last finite value up to the line's last iteration, and a seed with no finite
+  value at all takes the line's worst value, so a line does not look better for losing seeds.
 """
 
 from __future__ import annotations
@@ -43,6 +50,9 @@ TASK_OUTCOME = {"reacher": "final_distance", "handkerchief": "flipped", "tshirt"
 OUTCOME_METRICS = tuple(f"{side}/{k}" for k in OUTCOME_KEYS for side in ("train", "eval"))
 METRIC_KEYS = (TRAIN, EVAL, BELLMAN, DEMO, *OUTCOME_METRICS)   # what dpnlab.report loads
 BELLMAN_ITERATIONS = 15                               # Fig. 7 and the summary's bellman_mean
+FINAL_K = 3             # "final": mean of the last 3 iterations (reacher: 450 samples around the paper's ≈ 2000)
+SEED_STATS = {          # the claims' per-seed statistics -> whether a higher value is better
+    "final_train": True, "last_train": True, "train_auc": True, "bellman": False}
 STATES = ("running", "failed", "killed", "diverged", "duplicate")   # counted in the summary
 # params that say where or how fast a run ran, not what it computed: never a group key
 NOT_CONFIG = ("seed", "seeds", "threads", "device", "resume", "note", "learn.stack", "learn.parallel_seeds",
@@ -298,3 +308,68 @@ def summarize(runs: pd.DataFrame, metrics: pd.DataFrame, threshold: float | None
     if len(out) and "n_dof" in out:
         out["n_dof"] = out["n_dof"].astype("Int64")
     return out
+
+
+# ---------------------------------------------------------------------------------- seed scores
+def _held(h: pd.DataFrame, to: float, hold: bool) -> tuple[np.ndarray, np.ndarray]:
+    """One run's finite (samples, values) at iterations up to ``to``; with ``hold`` (a diverged
+    run) its last finite value carried on to iteration ``to``, its samples at its own pace."""
+    h = h[(h["iteration"] <= to) & np.isfinite(h["value"])]
+    steps, values = h["step"].to_numpy(float), h["value"].to_numpy(float)
+    last = float(h["iteration"].max()) if len(h) else math.nan
+    if hold and len(h) and last < to:
+        more = np.arange(1, int(to - last) + 1)
+        steps = np.concatenate([steps, steps[-1] + more * steps[-1] / last])
+        values = np.concatenate([values, np.full(len(more), values[-1])])
+    return steps, values
+
+
+def _auc(steps: np.ndarray, values: np.ndarray) -> float:
+    """Area under the curve over samples / the samples it spans (one point: its value)."""
+    if len(values) < 2 or steps[-1] <= steps[0]:
+        return float(values.mean()) if len(values) else math.nan
+    return float(np.trapezoid(values, steps) / (steps[-1] - steps[0]))
+
+
+def _scores(train: pd.DataFrame, bellman: pd.DataFrame, ended: pd.DataFrame) -> dict[str, list[float]]:
+    """Each ended run's :data:`SEED_STATS` (rows of ``ended`` in order) up to the line's common
+    last iteration (of its finished runs; of every ended run when none finished)."""
+    done = ended.loc[ended["state"] == "finished", "run_id"]
+    at = common_last(train[train["run_id"].isin(done)]) if len(done) else (
+        float(train["iteration"].max()) if len(train) else math.nan)
+    out: dict[str, list[float]] = {k: [] for k in SEED_STATS}
+    for rid, state in zip(ended["run_id"], ended["state"]):
+        hold = state == "diverged"
+        steps, values = _held(train[train["run_id"] == rid], at, hold)
+        out["final_train"].append(float(values[-FINAL_K:].mean()) if len(values) else math.nan)
+        out["last_train"].append(float(values[-1]) if len(values) else math.nan)
+        out["train_auc"].append(_auc(steps, values))
+        _, be = _held(bellman[bellman["run_id"] == rid], min(BELLMAN_ITERATIONS, at), hold)
+        out["bellman"].append(float(be.mean()) if len(be) else math.nan)
+    for key, higher in SEED_STATS.items():   # a seed with nothing finite: the line's worst value
+        vals = np.asarray(out[key])
+        known = vals[np.isfinite(vals)]
+        if len(known):
+            vals[~np.isfinite(vals)] = known.min() if higher else known.max()
+        out[key] = vals.tolist()
+    return out
+
+
+def claim_summary(runs: pd.DataFrame, metrics: pd.DataFrame, keys: list[str] | None = None) -> pd.DataFrame:
+    """:func:`summarize`'s rows with the seeds' scores beside: ``seed_ids`` and ``seed_diverged``
+    (one entry per ended run, by seed) and ``<stat>_values`` for each of :data:`SEED_STATS`."""
+    if "variant" not in runs.columns:
+        runs = runs.assign(variant="")
+    metrics = with_iterations(metrics)
+    out = summarize(runs, metrics, keys=keys)
+    train, bellman = (history(metrics, k, runs["run_id"]) for k in (TRAIN, BELLMAN))
+    extra = []
+    for _, g in groups(runs, keys):
+        ended = g[g["state"].isin(("finished", "diverged"))]
+        ended = ended.assign(_seed=ended["seed"] if "seed" in ended else np.nan).sort_values("_seed", kind="stable")
+        scores = _scores(train[train["run_id"].isin(ended["run_id"])],
+                         bellman[bellman["run_id"].isin(ended["run_id"])], ended)
+        extra.append({"seed_ids": tuple(ended["_seed"].tolist()),
+                      "seed_diverged": tuple((ended["state"] == "diverged").tolist())}
+                     | {f"{k}_values": tuple(v) for k, v in scores.items()})
+    return pd.concat([out, pd.DataFrame(extra, index=out.index)], axis=1) if len(out) else out

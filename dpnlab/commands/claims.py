@@ -21,7 +21,7 @@ import pandas as pd
 
 from dpnlab import archive, claim_rules, claims, console, report
 from dpnlab.config import ConfigError
-from dpnlab.report_data import GROUP, summarize
+from dpnlab.report_data import FINAL_K, GROUP, claim_summary
 from dpnlab.tracking import runs_root
 
 
@@ -39,20 +39,30 @@ def markdown(table: pd.DataFrame, selection: dict[str, str]) -> str:
     """claims.md: the rules, the claims table, then one row per verdict."""
     head = ["# The paper's claims, verdicts computed from the store", ""]
     head += [f"- {k}: `{v}`" for k, v in selection.items() if v]
-    head += ["- statistics over FINISHED runs, one per seed (see the report's summary.md); intervals: 95 % "
-             "percentile bootstrap of the mean over seeds", "- `agrees`: yes when the verdict is the paper's "
-             "direction, no when it is the opposite, undecided otherwise (level, mixed, too few seeds)",
-             "- `beside`: the greedy eval and the outcome metrics, shown and never used for the verdict", "",
-             "## Rules", ""]
-    head += [f"- `{k}`: {v}" for k, v in claim_rules.RULES_TEXT.items()]
+    head += ["- a line's seeds: the runs that ended, finished or diverged (`seeds`: finished n of m); a diverged "
+             "seed is scored by its last finite values (its curve held there to the line's last iteration; none "
+             "finite: the line's worst value), marked † in `numbers`; running, failed and killed runs are no seeds",
+             f"- `numbers`: per line the mean over its seeds, the 95 % Student t interval of the mean and each "
+             f"seed's value (by seed); final = mean of the last {FINAL_K} iterations per seed, the last iteration "
+             "and the area under the curve beside it (`beside`)",
+             "- `pairs`: per pair of lines A − B, the difference of the means, Welch's 95 % interval, P(A>B) and "
+             "the test that decides (see the rules)",
+             f"- `verdict`: {', '.join(claim_rules.VERDICTS)}; `survivors`: the same rule on the finished seeds "
+             "alone (diverged seeds dropped), shown and never the verdict",
+             "- `agrees`: yes when the claim holds, no when it does not hold (or changes with U), undecided when "
+             "not shown or too few seeds",
+             "- `beside`: the other statistics, the greedy eval and the outcome metrics, shown and never used for "
+             "the verdict", "", "## Rules", ""]
+    head += [f"- `{k}`: {v}" for k, v in claims.RULES_TEXT.items()]
     head += ["", "## Claims", "", "| claim | figure | claim (paper) | lines A | lines B | metric | rule | holds when |",
              "|---|---|---|---|---|---|---|---|"]
     fmt = lambda lines: "every other line" if lines is None else "—" if not lines else ", ".join(
         f"{a}+demo" if i == "demo" else (a if i == "none" else f"{a} (init {i})") for a, i in lines)
-    head += [f"| {c.id} | {c.figure} | {c.text} | {fmt(c.a)} | {fmt(c.b)} | {claim_rules.STATS[c.stat]} | {c.rule} | "
-             f"{c.expect} |" for c in claims.CLAIMS]
-    cols = ["claim", "experiment", "n_dof", "variant", "budget", "seeds", "verdict", "agrees", "numbers", "beside",
-            "note"]
+    b_text = lambda c: fmt(c.b) + (f" but {', '.join(c.not_b)}" if c.b is None and c.not_b else "")
+    head += [f"| {c.id} | {c.figure} | {c.text} | {fmt(c.a)} | {b_text(c)} | {claims.STATS[c.stat]} | {c.rule} | "
+             f"{claims.holds_when(c)} |" for c in claims.CLAIMS]
+    cols = ["claim", "experiment", "n_dof", "variant", "budget", "seeds", "verdict", "survivors", "agrees", "numbers",
+            "pairs", "beside", "note"]
     body = table[cols].to_markdown(index=False) if len(table) else "(no claims)"
     return "\n".join(head) + "\n\n## Verdicts\n\n" + body + "\n"
 
@@ -63,12 +73,13 @@ def readme_table(table: pd.DataFrame) -> str:
     The README's claims table is this text verbatim (``tests/test_claims.py`` checks it against the
     committed ``docs/results/claims/claims_readme.md``), so it is output, never prose."""
     text = {c.id: c.text for c in claims.CLAIMS}
-    lines = ["| claim (paper) | experiment | budget | seeds | numbers (the claim's statistic) | verdict | agrees |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| claim (paper) | experiment | budget | seeds (finished of ended) | numbers (the claim's statistic: "
+             "mean [95 % interval] (seeds)) | pairs (A − B) | verdict | survivors only | agrees |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in table.to_dict("records"):
         cells = [f"{text.get(r['claim'], r['claim'])} (`{r['claim']}`)", r.get("experiment") or "—",
-                 r.get("budget") or "—", r.get("seeds") or "—", r.get("numbers") or "—",
-                 f"**{r['verdict']}**", r.get("agrees") or "—"]
+                 r.get("budget") or "—", r.get("seeds") or "—", r.get("numbers") or "—", r.get("pairs") or "—",
+                 f"**{r['verdict']}**", r.get("survivors") or "—", r.get("agrees") or "—"]
         lines.append("| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -84,7 +95,7 @@ def main(argv: list[str]) -> int:
         print(f"dpnlab: error: {err}", file=sys.stderr)
         return 2
     report.warn(warnings)
-    summary = summarize(runs, metrics, keys=["experiment", *GROUP])
+    summary = claim_summary(runs, metrics, keys=["experiment", *GROUP])
     table = claims.evaluate(summary)
     out = _out_dir(opts.report.out)
     out.mkdir(parents=True, exist_ok=True)
