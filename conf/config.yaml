@@ -41,6 +41,9 @@ learn:
   precision: fp32     # fp32 | bf16 | auto: bf16 autocast for the updates' network passes (fp32 weights and signals)
   stack: auto         # auto | off | vmap | grouped: a group's updates in one stacked pass, or seed by seed (README)
   parallel_seeds: auto  # auto | n: seeds updated at once, one torch thread each (CPU, seed by seed; auto = min(S, threads))
+  grad_clip: 0.0      # >0: clip each gradient step's total norm to this (a stabiliser to test; 0 = off)
+  drop_last: false    # true: no step on an epoch's short last minibatch (450 = 14·32 + 2)
+  eval_set: -1        # transitions in the task's fixed evaluation set for Fig. 7 (-1: learn.memory; 0: none)
 
 tracking:
   uri: null           # null = sqlite:///<abs>/runs/mlflow.db ; or http://host:port

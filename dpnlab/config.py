@@ -55,6 +55,9 @@ class LearnConfig:
     precision: str = "fp32"   # fp32 | bf16 | auto: the network passes of the updates (dpnlab.precision)
     stack: str = "auto"       # auto | off | vmap | grouped: a group's updates stacked or seed by seed
     parallel_seeds: str = "auto"  # auto | n >= 1: seeds of a group updated at once, one torch thread each
+    grad_clip: float = 0.0    # > 0: clip each step's total gradient norm to this (0 = off)
+    drop_last: bool = False   # no gradient step on an epoch's short last minibatch (450 = 14·32 + 2)
+    eval_set: int = -1        # transitions in the task's fixed evaluation set (-1: learn.memory; 0: none)
 
 
 @dataclass
@@ -179,6 +182,11 @@ def validate(cfg: DictConfig | dict) -> Config:
     _check(math.isfinite(L.lr) and L.lr > 0, "learn.lr", "must be a finite number > 0", L.lr)
     _check(L.diverge_above > 0, "learn.diverge_above", "must be > 0", L.diverge_above)
     _check(L.loss_threshold >= 0, "learn.loss_threshold", "must be >= 0 (0 = off)", L.loss_threshold)
+    _check(math.isfinite(L.grad_clip) and L.grad_clip >= 0, "learn.grad_clip", "must be a finite number >= 0 (0 = off)",
+           L.grad_clip)
+    _check(L.eval_set >= -1, "learn.eval_set", "must be >= 0, or -1 for learn.memory", L.eval_set)
+    if L.eval_set == -1:
+        L.eval_set = L.memory
     _check(L.optimizer in ("adam", "rmsprop"), "learn.optimizer", "must be adam or rmsprop", L.optimizer)
     _check(L.update_every in ("step", "episode", "iteration"), "learn.update_every",
            "must be step, episode or iteration", L.update_every)

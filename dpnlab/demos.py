@@ -261,11 +261,13 @@ def generator_key(env: gym.Env) -> dict:
     return {"class": f"{type(u).__module__}.{type(u).__name__}", "args": args, "code": code.hexdigest()[:12]}
 
 
-def cache_path(root: Path, meta: dict, n_samples: int, steps: int, seed: int, generator: dict | None = None) -> Path:
+def cache_path(root: Path, meta: dict, n_samples: int, steps: int, seed: int, generator: dict | None = None,
+               folder: str = "demos") -> Path:
     """Where the scripted demonstrations of this task setting are cached (keyed by content:
     the task, L, T, the seed and :func:`generator_key`, so a changed demonstrator, env default
-    or env code never reuses stale demos)."""
+    or env code never reuses stale demos); ``folder``: another recording of the kind (the
+    fixed evaluation sets, :mod:`dpnlab.eval_set`)."""
     key = json.dumps({"meta": meta, "n": n_samples, "steps": steps, "seed": seed, "generator": generator},
                      sort_keys=True, default=str)
     digest = hashlib.sha1(key.encode()).hexdigest()[:10]
-    return root / "demos" / f"{meta['env_id'].split('/')[-1].lower()}-L{n_samples}-{digest}.npz"
+    return root / folder / f"{meta['env_id'].split('/')[-1].lower()}-L{n_samples}-{digest}.npz"

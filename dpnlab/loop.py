@@ -21,10 +21,11 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from dpnlab import demos
+from dpnlab import demos, diagnostics
 from dpnlab.agents import agent_class
 from dpnlab.config import Config, ConfigError
 from dpnlab.envs import episode_seed, make_env, resolve_device  # noqa: F401  (re-exported: the run's env)
+from dpnlab.eval_set import evaluation_set
 from dpnlab.group import Group
 from dpnlab.memory import Memory
 from dpnlab.metrics import Diverged, check_divergence, iteration_metrics, outcome_metrics
@@ -84,6 +85,10 @@ class Run:
                                              else (None, None))
         Agent = agent_class(cfg.algo.family)
         self.agent = Agent(cfg, obs_shape, self.n_actions, self.device, cfg.total_steps)
+        if self.agent.has_value and cfg.learn.eval_set > 0:   # Fig. 7 on common ground (dpnlab.eval_set)
+            self.agent.eval_set = evaluation_set(self.env, cfg.task.env_id, cfg.task.kwargs, cfg.learn.eval_set,
+                                                 cfg.learn.steps, root).to(self.device)
+        self.update_log: list[dict[str, float]] = []   # the last iteration's per-target-update diagnostics
         dqn_schedule = cfg.learn.update_every == "step"
         capacity = min(cfg.algo.replay, cfg.total_steps + cfg.learn.demo_samples) if dqn_schedule else cfg.learn.memory
         self.memory = Memory(max(capacity, cfg.learn.batch_size), obs_shape)
@@ -156,6 +161,10 @@ class Run:
                    **iteration_metrics(self.agent, self._before, self.memory, cfg.learn.memory)}
         if self.cfg.algo.family == "dqn":
             metrics["epsilon"] = self.agent.epsilon()
+        self.update_log = list(getattr(self.agent, "subproblems", []))
+        if self.update_log:
+            self.agent.subproblems.clear()
+            metrics.update(diagnostics.iteration_means(self.update_log))
         if timers["unstable"] + eval_timers["unstable"]:
             metrics["unstable_episodes"] = float(timers["unstable"] + eval_timers["unstable"])
         check_divergence(metrics, cfg.learn.diverge_above)
@@ -163,6 +172,12 @@ class Run:
         st.best_eval = max(st.best_eval, metrics["eval/avg_reward"])
         st.history.append({"step": st.samples, **metrics})
         return metrics
+
+    def update_metrics(self) -> list[tuple[int, dict[str, float]]]:
+        """The last iteration's diagnostics per target update as (MLflow step = the target
+        update's index, ``update/<name>`` metrics): :mod:`dpnlab.diagnostics`."""
+        return [(int(r["index"]), {diagnostics.PREFIX + k: v for k, v in r.items() if k != "index"})
+                for r in self.update_log]
 
     def greedy_frames(self) -> list[np.ndarray]:
         """Frames (render_mode rgb_array) of one greedy episode, reset frame first, for the

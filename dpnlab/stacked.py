@@ -49,7 +49,7 @@ from torch.func import stack_module_state
 from dpnlab import targets
 from dpnlab.agents import dpn, dqn
 from dpnlab.memory import Batch, Memory
-from dpnlab.metrics import Diverged, backup_error
+from dpnlab.metrics import Diverged
 from dpnlab.stacked_forward import Params, StackedForward
 from dpnlab.stacked_optim import StackedOptimizer
 
@@ -63,7 +63,8 @@ if TYPE_CHECKING:
 def stackable(agent: object, cfg: Config) -> bool:
     """Whether a seed's updates can run in the stacked pass: the plain DQN/DPN agents (the
     baselines' own ``update`` differs) under Algorithm 1's schedules (not DQN's per-step one)."""
-    return type(agent) in (dqn.Agent, dpn.Agent) and cfg.learn.update_every != "step"
+    return (type(agent) in (dqn.Agent, dpn.Agent) and cfg.learn.update_every != "step"
+            and not cfg.learn.grad_clip and not cfg.learn.drop_last)   # both: the per-seed update only
 
 
 def stack_batches(batches: Sequence[Batch]) -> Batch:
@@ -220,11 +221,6 @@ class StackedAgents:
         self.optim.step(grads, active)
         return per_seed.detach()
 
-    @torch.no_grad()
-    def _sync_target(self, s: int) -> None:
-        for name, p in self.params.items():
-            self.tparams[name][s].copy_(p[s])
-
     # ---- Algorithm 1
     def update(self, memories: Sequence[Memory | None], n_updates: int) -> StackedUpdate:
         """UpdatePNetwork(θ, θ⁻, D, N) for all seeds at once (``dqn.Agent.update`` per seed).
@@ -254,6 +250,7 @@ class StackedAgents:
         rows = torch.arange(self.S, device=self.device)[:, None]
         active = [n_updates > 0 and s not in self.stopped and s not in skip for s in range(self.S)]
         sub_done, epochs_done, steps = [0] * self.S, [0] * self.S, [0] * self.S
+        first_epoch: dict[int, Tensor] = {}   # each seed's current sub-problem's first epoch loss (diagnostics)
         need_signal = list(active)
         y_all = torch.zeros(self.S, n, device=self.device)
         loss_sum = torch.zeros(self.S, device=self.device)
@@ -277,13 +274,17 @@ class StackedAgents:
             epoch_mean = per_mb.mean(1)
             epoch_log.append((epoch_mean, list(active)))
             for s in range(self.S):
+                if active[s] and epochs_done[s] == 0:
+                    first_epoch[s] = epoch_mean[s]
+            for s in range(self.S):
                 if active[s]:
                     steps[s] += per_mb.shape[1]
                     epochs_done[s] += 1
             below = epoch_mean.tolist() if thr > 0 else [math.inf] * self.S
             ending = [s for s in range(self.S) if active[s] and (epochs_done[s] == U or below[s] < thr)]
             if ending:
-                self._end_subproblems(ending, epoch_mean, batches, result)
+                stats = {s: {"loss_first": first_epoch[s], "epochs": float(epochs_done[s])} for s in ending}
+                self._end_subproblems(ending, epoch_mean, batches, result, stats)
                 for s in ending:
                     epochs_done[s] = 0
                     sub_done[s] += 1
@@ -304,21 +305,18 @@ class StackedAgents:
         return result
 
     def _end_subproblems(self, ending: list[int], last_epoch: Tensor, batches: list[Batch],
-                         result: StackedUpdate) -> None:
-        """End of a sub-problem for ``ending``: divergence check, Eq. 18 per target update, θ⁻ ← θ.
-
-        The Bellman error goes through :func:`dpnlab.metrics.backup_error` on the agent itself
-        (its net and target are views of the stacks): the very code of the single-seed path.
-        """
+                         result: StackedUpdate, stats: dict[int, dict]) -> None:
+        """End of a sub-problem for ``ending``: divergence check, then the agent's own
+        :meth:`dpnlab.agents.dqn.Agent.end_subproblem` (Eq. 18, the diagnostics, θ⁻ ← θ): its
+        net and target are views of the stacks, so it is the very code of the single-seed path
+        (the copy into the target's view is the stack's own slice copy)."""
         sub_loss = last_epoch.tolist()    # one read per sub-problem
         for s in ending:
             if not math.isfinite(sub_loss[s]):
                 result.diverged[s] = Diverged(f"non-finite loss ({sub_loss[s]}) in UpdatePNetwork")
                 self.stopped.add(s)
                 continue
-            a = self.agents[s]
-            a.backup_errors.append(backup_error(a, a.target, batches[s]))
-            self._sync_target(s)
+            self.agents[s].end_subproblem(batches[s], stats={**stats[s], "loss_last": last_epoch[s]})
 
 
 def make_group(agent_factory: Callable[[int], dqn.Agent], seeds: Sequence[int], precision: str = "fp32",

@@ -94,10 +94,13 @@ def dueling_p(v: Tensor, adv: Tensor, eta: float) -> Tensor:
     ``adv``: (B, |A|). Returns (B, |A|). Note ``exp(eta·A)`` is taken literally (as the paper
     writes it): it overflows if ``eta·A`` exceeds ~88 in float32.
     """
-    n_actions = adv.shape[-1]
-    v = v.reshape(-1, 1)
-    penalty = (torch.exp(eta * adv).sum(dim=-1, keepdim=True) - 1.0) / (eta * n_actions)
-    return v + adv - penalty
+    return v.reshape(-1, 1) + adv - dueling_penalty(adv, eta)[:, None]
+
+
+def dueling_penalty(adv: Tensor, eta: float) -> Tensor:
+    """Eq. (17)'s last term, ``(1/(eta·|A|))·(sum_a' exp(eta·A(s,a')) − 1)``, shape (B,): zero
+    when ``exp(eta·A)`` is a distribution (``A`` = (1/eta) log pi), so it pulls A towards one."""
+    return (torch.exp(eta * adv).sum(dim=-1) - 1.0) / (eta * adv.shape[-1])
 
 
 def dueling_q(v: Tensor, adv: Tensor) -> Tensor:

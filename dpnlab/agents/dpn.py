@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dpnlab import targets
+from dpnlab import diagnostics, targets
 from dpnlab.agents import dqn
 from dpnlab.memory import Batch
 from dpnlab.metrics import Diverged
@@ -38,6 +38,20 @@ class Agent(dqn.Agent):
             return int(out.argmax())
         probs = self.policy_probs(out.double()).cpu().numpy()
         return int(self.rng.choice(self.n_actions, p=probs / probs.sum()))
+
+    @torch.no_grad()
+    def measured_outputs(self, obs: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Dueling DPN: P from the V and A streams of the same pass, and their diagnostics
+        (max η·A, Eq. 17's penalty: :func:`dpnlab.diagnostics.dueling_streams`)."""
+        if self.net.head != "dueling_p":
+            return super().measured_outputs(obs)
+        outs, advs = [], []
+        for chunk in obs.split(dqn.SIGNAL_CHUNK):
+            z = self.net.torso(chunk.to(self.device))
+            v, adv = self.net.value(z), self.net.advantage(z)
+            outs.append(targets.dueling_p(v, adv, self.eta))
+            advs.append(adv)
+        return torch.cat(outs), diagnostics.dueling_streams(torch.cat(advs), self.eta)
 
     @torch.no_grad()
     def teaching_signal(self, batch: Batch, out: torch.Tensor | None = None,

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dpnlab import targets
+from dpnlab import diagnostics, targets
 from dpnlab.memory import Batch, Memory
 from dpnlab.metrics import Diverged, backup_error
 from dpnlab.nets import ImageNet
@@ -64,6 +64,11 @@ class Agent:
         self.epsilon_offset = 0  # env steps credited to the ε schedule by a prior-policy init
         self.backup_errors: list[float] = []   # Eq. 18 per target update, since the loop last cleared it
         self.backup_window = int(cfg.learn.memory)   # D for the per-step schedule: the newest E transitions
+        self.subproblems: list[dict[str, float]] = []   # dpnlab.diagnostics per target update, drained by the loop
+        self.target_updates = 0   # θ⁻ ← θ copies since the learner started (the diagnostics' MLflow step)
+        self.eval_set: Batch | None = None   # the task's fixed evaluation set (dpnlab.eval_set), set by the loop
+        self._grad_norms: list[torch.Tensor] = []   # since the last target update
+        self._step_losses: list[float] = []         # per-step schedule: minibatch losses since the last copy
 
     # ----------------------------------------------------------------- acting (policy)
     def epsilon(self) -> float:
@@ -116,12 +121,50 @@ class Agent:
         loss = self.loss(pred, y)
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
+        self._grad_norms.append(self._clip_grads())
         self.optim.step()
         self.grad_steps += 1
         return loss.detach()
 
+    def _clip_grads(self) -> torch.Tensor:
+        """The step's total gradient norm (a runaway diagnostic), clipped to ``learn.grad_clip``
+        when that is set (> 0): one of the stabilisers the runaway is tested against."""
+        params = [p for p in self.net.parameters() if p.grad is not None]
+        norm = torch.nn.utils.get_total_norm([p.grad for p in params])
+        if self.learn.grad_clip > 0:
+            torch.nn.utils.clip_grads_with_norm_(params, self.learn.grad_clip, norm)
+        return norm.detach()
+
     def sync_target(self) -> None:
         self.target.load_state_dict(self.net.state_dict())
+
+    @torch.no_grad()
+    def measured_outputs(self, obs: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """θ's outputs on ``obs`` and any head-specific diagnostics of the same pass (none here)."""
+        return self.outputs(obs), {}
+
+    def end_subproblem(self, data: Batch, out_s: torch.Tensor | None = None, out_next: torch.Tensor | None = None,
+                       stats: dict | None = None, extra: dict | None = None) -> None:
+        """θ⁻ ← θ, after measuring the sub-problem that ends here: Eq. 18 on D (``bellman_error``,
+        :func:`backup_error`), on the fixed evaluation set, and the runaway diagnostics
+        (:mod:`dpnlab.diagnostics`), all from θ's outputs ``out_s`` on D and θ⁻'s ``out_next`` on
+        its next states where the caller has them. One path for every schedule and the stack."""
+        if out_s is None:
+            out_s, extra = self.measured_outputs(data.obs)
+        record: dict = dict(stats or {})
+        record.update(extra or {})
+        record.update(diagnostics.on_memory(self, data, out_s))
+        if self._grad_norms:
+            record["grad_norm"] = torch.stack(self._grad_norms).mean()
+            self._grad_norms.clear()
+        if self.eval_set is not None:
+            record.update(diagnostics.fixed_set_error(self, self.eval_set))
+        be = backup_error(self, self.target, data, out_s, out_next)
+        self.backup_errors.append(be)
+        record["bellman_error"], record["samples"] = be, self.env_steps
+        self.sync_target()
+        self.target_updates += 1
+        self.subproblems.append({"index": self.target_updates, **diagnostics.read(record)})
 
     def observe(self, n: int = 1) -> None:
         self.env_steps += n
@@ -136,9 +179,13 @@ class Agent:
             loss = float(self.descend(batch, self.teaching_signal(batch)))
             if not math.isfinite(loss):
                 raise Diverged(f"non-finite loss ({loss}) at gradient step {self.grad_steps}")
+        if loss is not None:
+            self._step_losses.append(loss)
         if self.env_steps % self.algo.target_every == 0:
-            self.backup_errors.append(backup_error(self, self.target, memory.all(newest=self.backup_window)))
-            self.sync_target()
+            losses = self._step_losses
+            steps = {"loss_first": losses[0], "loss_last": losses[-1]} if losses else {}
+            self._step_losses = []
+            self.end_subproblem(memory.all(newest=self.backup_window), stats=steps)
         return loss
 
     def update(self, memory: Memory, n_updates: int, precompute: bool = True) -> float:
@@ -151,30 +198,37 @@ class Agent:
         data = memory.all().to(self.device)    # D on the device for the whole update: one copy, not one per step
         losses: list[torch.Tensor] = []
         out_s = None   # θ⁻'s outputs on D's states, when known: θ's at the end of the last sub-problem
+        drop_last = self.learn.drop_last and len(data) > self.learn.batch_size
         for _ in range(n_updates):
             # θ⁻'s passes over D serve the signals and Eq. 18's backup alike (θ⁻ is fixed until the
             # copy), and θ's pass at a sub-problem's end is the next θ⁻'s: 2 passes over D per target
             # update instead of 4 (DPN), the same numbers (tests/test_agents.py)
             out_next = self.outputs(data.next_obs, self.target)
             y_all = self.teaching_signal(data, out_s, out_next) if precompute else None
+            first_epoch, epochs = None, 0
             for _epoch in range(self.learn.epochs):
+                epochs += 1
                 # the shuffle from the run's CPU generator (same draws on every device), moved once per epoch
                 perm = torch.randperm(len(data), generator=self.gen).to(self.device)
                 epoch_losses = []
                 for idx in perm.split(self.learn.batch_size):
+                    if drop_last and len(idx) < self.learn.batch_size:
+                        continue   # learn.drop_last: no step on the short remainder (450 = 14·32 + 2)
                     mb = data.index(idx)
                     y = y_all[idx] if precompute else self.teaching_signal(mb)
                     epoch_losses.append(self.descend(mb, y))
                 losses.extend(epoch_losses)
+                first_epoch = torch.stack(epoch_losses).mean() if first_epoch is None else first_epoch
                 threshold = self.learn.loss_threshold
                 if threshold > 0 and float(torch.stack(epoch_losses).mean()) < threshold:
                     break
-            sub_loss = float(torch.stack(losses[-len(epoch_losses):]).mean())  # one sync per sub-problem
+            last_epoch = torch.stack(losses[-len(epoch_losses):]).mean()
+            sub_loss = float(last_epoch)  # one sync per sub-problem
             if not math.isfinite(sub_loss):
                 raise Diverged(f"non-finite loss ({sub_loss}) in UpdatePNetwork")
-            out_s = self.outputs(data.obs)
-            self.backup_errors.append(backup_error(self, self.target, data, out_s, out_next))
-            self.sync_target()
+            out_s, extra = self.measured_outputs(data.obs)
+            stats = {"loss_first": first_epoch, "loss_last": last_epoch, "epochs": float(epochs)}
+            self.end_subproblem(data, out_s, out_next, stats, extra)
         return float(torch.stack(losses).mean()) if losses else float("nan")
 
     def initialise(self, memory: Memory, n_updates: int) -> float:
@@ -193,13 +247,16 @@ class Agent:
         """After the initialising UpdatePNetwork (here, or stacked in a group): ε to its end."""
         self.epsilon_offset = int(math.ceil(self.algo.epsilon_fraction * self.total_steps))
         self.backup_errors.clear()   # the demonstrations' backups are not the learner's
+        self.subproblems.clear()
+        self.target_updates = 0
 
     # ----------------------------------------------------------------- state (checkpoints)
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "target": self.target.state_dict(),
                 "optim": self.optim.state_dict(), "gen": self.gen.get_state(),
                 "rng": self.rng.bit_generator.state, "env_steps": self.env_steps,
-                "grad_steps": self.grad_steps, "epsilon_offset": self.epsilon_offset}
+                "grad_steps": self.grad_steps, "epsilon_offset": self.epsilon_offset,
+                "target_updates": self.target_updates}
 
     def load_state_dict(self, state: dict) -> None:
         self.net.load_state_dict(state["net"])
@@ -209,3 +266,4 @@ class Agent:
         self.rng.bit_generator.state = state["rng"]
         self.env_steps, self.grad_steps = int(state["env_steps"]), int(state["grad_steps"])
         self.epsilon_offset = int(state.get("epsilon_offset", 0))
+        self.target_updates = int(state.get("target_updates", 0))

@@ -158,6 +158,8 @@ def run_phases(cfg: Config, members: Sequence[Member], group_tags: dict[str, str
                         m.run.save_checkpoint(m.out_dir / CHECKPOINT, m.tracker.run_id)
                         m.phase("metrics")
                         m.tracker.log_metrics(out, step=m.run.state.samples)
+                        for index, values in m.run.update_metrics():   # per target update (dpnlab.diagnostics)
+                            m.tracker.log_metrics(values, step=index)
                     except Diverged as err:     # this seed alone: the others go on
                         err.iteration = err.iteration or m.run.state.iteration
                         group.drop(i)
