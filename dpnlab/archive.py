@@ -168,12 +168,27 @@ def histories(client: MlflowClient, keys: dict[str, Iterable[str]]) -> pd.DataFr
     return table.sort_values(["run_id", "key", "step", "timestamp"], kind="stable").reset_index(drop=True)
 
 
+def identities(runs: pd.DataFrame) -> dict[str, str]:
+    """Store run id -> identity (its ``dpnlab.source_run`` tag, else the id itself) of a report's runs."""
+    tag = f"tags.{SOURCE_TAG}"
+    if tag not in runs:
+        return dict(zip(runs["run_id"], runs["run_id"]))
+    return dict(zip(runs["run_id"], runs[tag].where(runs[tag].notna() & (runs[tag] != ""), runs["run_id"])))
+
+
 def write(out: Path, client: MlflowClient, runs: pd.DataFrame) -> list[Path]:
-    """``runs.csv`` and ``metrics.csv.gz`` of the report's runs into ``out``."""
+    """``runs.csv`` and ``metrics.csv.gz`` of the report's runs into ``out``, each run under its
+    identity (:func:`identities`): an imported run gets a new id in every store, its identity
+    stays, so a report rebuilt from an import writes the same bytes (and the rows in the same order)."""
     table = run_table(runs)
-    table.to_csv(out / RUNS, index=False)
     every = {run_id: client.get_run(run_id).data.metrics.keys() for run_id in table["run_id"]}
-    histories(client, every).to_csv(out / METRICS, index=False, na_rep="nan", compression=_GZIP)
+    metrics = histories(client, every)
+    ident = identities(table)
+    table = table.assign(run_id=table["run_id"].map(ident)).sort_values("run_id", kind="stable")
+    metrics = metrics.assign(run_id=metrics["run_id"].map(ident))
+    table.to_csv(out / RUNS, index=False)
+    metrics.sort_values(["run_id", "key", "step", "timestamp"], kind="stable").to_csv(
+        out / METRICS, index=False, na_rep="nan", compression=_GZIP)
     return [out / RUNS, out / METRICS]
 
 

@@ -94,10 +94,7 @@ def by_identity(runs: pd.DataFrame, metrics: pd.DataFrame) -> tuple[pd.DataFrame
     ``tags.dpnlab.source_run``), not by the id the temporary store gave it: the seeds of a group
     are then taken in the same order on every rebuild, so a mean over three or more of them
     comes out the same to the last bit (float addition is not associative)."""
-    col = f"tags.{archive.SOURCE_TAG}"
-    if col not in runs:
-        return runs, metrics
-    ident = dict(zip(runs["run_id"], runs[col].where(runs[col].notna() & (runs[col] != ""), runs["run_id"])))
+    ident = archive.identities(runs)
     metrics = metrics.assign(run_id=metrics["run_id"].map(ident))
     metrics = metrics.sort_values(["run_id", "key", "step", "timestamp"], kind="stable").reset_index(drop=True)
     return runs.assign(run_id=runs["run_id"].map(ident)), metrics
