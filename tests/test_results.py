@@ -207,6 +207,21 @@ def test_changes_matches_rows_by_claim_experiment_budget_and_lines():
     assert results_page.changes(new, new) == "0 row(s) changed, 2 kept their verdict."
 
 
+def test_the_change_log_compares_with_the_committed_claims_where_there_is_a_checkout(tmp_path):
+    """Rebuilt twice before a commit, the log still says what the commit changes (HEAD → new)."""
+    root = tmp_path / "docs" / "results"
+    (root / "claims").mkdir(parents=True)
+    (root / "claims" / "claims.csv").write_text("claim,verdict\nc,committed\n")
+    assert results.old_claims(root) == b"claim,verdict\nc,committed\n"     # no checkout: the file on disk
+    git = lambda *a: subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *a], cwd=tmp_path,
+                                    check=True, capture_output=True)
+    git("init", "-q")
+    git("add", "docs")
+    git("commit", "-q", "-m", "claims")
+    (root / "claims" / "claims.csv").write_text("claim,verdict\nc,rebuilt once\n")
+    assert results.old_claims(root) == b"claim,verdict\nc,committed\n"
+
+
 @pytest.mark.slow
 def test_a_rebuild_of_the_committed_results_gives_the_committed_bytes(tmp_path):
     """``make results`` on a fresh clone: the committed docs/results and README come out unchanged."""

@@ -9,7 +9,8 @@ in the repository. This command starts from an empty temporary store, imports ev
 functions ``dpnlab report report.experiment=<preset> report.out=<folder>`` runs), the claims
 into ``root/claims/`` (``dpnlab claims``: claims.csv, claims.md), the results page
 ``root/README.md`` (:mod:`dpnlab.results_page`) and the block between the results markers of
-``readme`` (``readme=none`` leaves it).
+``readme`` (``readme=none`` leaves it). The page's change-log compares the committed claims
+table (:func:`old_claims`) with the new one.
 
 Everything is made in a staging folder first and copied over only once all of it is made, and
 only files whose bytes change are written: a bad archive is one line, exit 2, and nothing
@@ -19,7 +20,9 @@ touched; running it twice, or on a fresh clone, leaves ``git status`` clean. Fol
 
 from __future__ import annotations
 
+import io
 import shutil
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -68,11 +71,29 @@ def folders(root: Path) -> tuple[list[Path], list[str]]:
     return held, stale
 
 
-def _old_claims(root: Path) -> pd.DataFrame | None:
-    """The claims table this rebuild replaces (its change-log's "old"); None where unreadable."""
+def old_claims(root: Path) -> bytes | None:
+    """The claims table this rebuild replaces (its change-log's "old"): the committed one (git's
+    HEAD) where ``root`` is in a checkout that has it, else the file about to be overwritten. Why
+    the committed one: rebuilding twice before a commit then logs the same changes twice (the
+    page stays byte-identical), and the log says what a commit of the rebuild changes."""
+    path = (root / CLAIMS / "claims.csv").resolve()
     try:
-        return pd.read_csv(root / CLAIMS / "claims.csv", dtype=str, keep_default_na=False)
-    except (OSError, ValueError):
+        top = subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=root, capture_output=True, text=True,
+                             timeout=10)
+        if top.returncode == 0:
+            rel = path.relative_to(Path(top.stdout.strip()).resolve()).as_posix()
+            shown = subprocess.run(["git", "show", f"HEAD:{rel}"], cwd=root, capture_output=True, timeout=10)
+            if shown.returncode == 0:
+                return shown.stdout
+    except (OSError, subprocess.SubprocessError, ValueError):
+        pass
+    return path.read_bytes() if path.is_file() else None
+
+
+def _table(text: bytes | None) -> pd.DataFrame | None:
+    try:
+        return None if text is None else pd.read_csv(io.BytesIO(text), dtype=str, keep_default_na=False)
+    except ValueError:
         return None
 
 
@@ -137,11 +158,11 @@ def build(root: Path, readme: Path | None, tmp: Path) -> list[Path]:
     for name in CLAIMS_FILES:
         shutil.copyfile(tmp / "claims" / name, stage / CLAIMS / name)
     new = pd.read_csv(stage / CLAIMS / "claims.csv", dtype=str, keep_default_na=False)
-    old_csv = root / CLAIMS / "claims.csv"
-    unchanged = old_csv.is_file() and old_csv.read_bytes() == (stage / CLAIMS / "claims.csv").read_bytes()
+    old = old_claims(root)
     old_page = (root / PAGE).read_text() if (root / PAGE).is_file() else None
-    log = results_page.kept_changes(old_page) if unchanged else None
-    log = log if log is not None else results_page.changes(_old_claims(root), new)
+    # no claim changed: the log of the last rebuild that changed one stays (a rerun changes no byte)
+    log = results_page.kept_changes(old_page) if old == (stage / CLAIMS / "claims.csv").read_bytes() else None
+    log = log if log is not None else results_page.changes(_table(old), new)
     (stage / PAGE).write_text(results_page.page(built, new, log, stale))
     changed = _publish(stage, root)
     if readme is not None and readme_text is not None:
