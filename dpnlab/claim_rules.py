@@ -29,6 +29,8 @@ MIN_SEEDS = 5                                          # seeds a line needs for 
 LARGE_ETA = 10.0                                       # "very large η" (the paper's grid ends at 20)
 ETA_RANGE = (0.01, 0.3)                                # "in a suitable range, i.e. [0.01, 0.3]"
 SHOWN = {"final_train": "final", "last_train": "last", "train_auc": "auc"}   # per-seed means shown beside
+# beside a Bellman-error claim: the other forms of Eq. 18 (fixed set raw and normalised, on D)
+SHOWN_BELLMAN = {"bellman_fixed_norm": "fixed set/|V|", "bellman_fixed": "fixed set raw", "bellman": "on D"}
 BESIDE = ("final_eval", "outcome_train", "success_train")                    # summary means, never judged on
 HOLDS, FAILS, NOT_SHOWN, FEW, NOT_MEASURED, CHANGES = (
     "holds", "does not hold", "not shown", "too few seeds", "not measured", "changes with U")
@@ -147,7 +149,7 @@ def beside_text(rows: pd.DataFrame, stat: str, with_u: bool = False) -> str:
     out = []
     for _, r in rows.iterrows():
         parts = [f"{name} {_num(values(r, s).mean() if len(values(r, s)) else np.nan, '.3g')}"
-                 for s, name in SHOWN.items() if s != stat]
+                 for s, name in (SHOWN_BELLMAN if stat.startswith("bellman") else SHOWN).items() if s != stat]
         for s in BESIDE:
             name = {"final_eval": "eval", "outcome_train": f"train {r.get('outcome', 'outcome')}",
                     "success_train": "train success"}[s]

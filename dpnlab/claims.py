@@ -47,7 +47,9 @@ U_SCAN = ("task", "n_dof", "samples", "variant_but_u")  # the cells of a U scan,
 NOT_LEARNING = ("random",)                              # a level to beat, not a baseline of "only DDPN ..."
 STATS = {"final_train": f"train/avg_reward, final: mean of the last {FINAL_K} iterations per seed",
          "train_auc": "train/avg_reward, area under the learning curve over samples / the samples it spans",
-         "bellman": f"bellman_error, mean over iterations 1-{BELLMAN_ITERATIONS}"}
+         "bellman": f"bellman_error (on each learner's own D), mean over iterations 1-{BELLMAN_ITERATIONS}",
+         "bellman_fixed_norm": f"bellman_error_fixed_norm (Eq. 18 on the task's fixed evaluation set, divided by mean "
+                               f"|V̂(s)| there), mean over iterations 1-{BELLMAN_ITERATIONS}"}
 
 _TEST = (f"Welch's two-sided t-test of mean(A) − mean(B) over the seeds, the pairs of one claim (row) corrected "
          f"together by Holm; a pair is **above**/**below** only when its Holm-adjusted p < {ALPHA:g}, in the "
@@ -110,10 +112,10 @@ CLAIMS: tuple[Claim, ...] = (
           (("dpn", "none"), ("ddpn", "none")), (), "final_train", "diverges", "diverged",
           context=(*CONTEXT, "algo"), eta=None),
     Claim("fig7_lower_bellman", "7", "DPN/DDPN have a lower Bellman error than DQN/DDQN", "reacher",
-          DPNS, DQNS, "bellman", "compare", "below"),
+          DPNS, DQNS, "bellman_fixed_norm", "compare", "below"),
     Claim("fig7_lower_bellman_same_schedule", "7", "… also against DQN/DDQN under DPN's schedule and loss (the "
           "_episode lines: only the target differs)", "reacher",
-          DPNS, (("dueling_dqn_episode", "none"), ("dqn_episode", "none")), "bellman", "compare", "below"),
+          DPNS, (("dueling_dqn_episode", "none"), ("dqn_episode", "none")), "bellman_fixed_norm", "compare", "below"),
     Claim("u_dpn_above_dqn", "5", "DPN/DDPN above DQN/DDQN, at every U of a U scan (the budget effect)",
           "reacher",
           DPNS, DQNS, "final_train", "by_u", "above", context=U_SCAN),
@@ -121,7 +123,7 @@ CLAIMS: tuple[Claim, ...] = (
           (("ddpn", "none"),), (("dpn", "none"),), "final_train", "by_u", "above", context=U_SCAN),
     Claim("u_fig7_lower_bellman", "7", "DPN/DDPN have a lower Bellman error than DQN/DDQN, at every U of a U scan",
           "reacher",
-          DPNS, DQNS, "bellman", "by_u", "below", context=U_SCAN),
+          DPNS, DQNS, "bellman_fixed_norm", "by_u", "below", context=U_SCAN),
     Claim("demo_speeds_learning", "5, 9, 11", "demonstrations (init=demo) speed learning", "*",
           (("*", "demo"),), (("*", "none"),), "train_auc", "compare", "above", context=(*CONTEXT, "algo")),
     Claim("fig9_ddpn_above_ddqn", "9", "DDPN above DDQN on the handkerchief (with and without demos)", "handkerchief",

@@ -48,11 +48,19 @@ TRAIN, EVAL, BELLMAN, DEMO = "train/avg_reward", "eval/avg_reward", "bellman_err
 OUTCOME_KEYS = ("final_reward", "success", "final_distance", "flipped", "fold_stage")
 TASK_OUTCOME = {"reacher": "final_distance", "handkerchief": "flipped", "tshirt": "fold_stage"}
 OUTCOME_METRICS = tuple(f"{side}/{k}" for k in OUTCOME_KEYS for side in ("train", "eval"))
-METRIC_KEYS = (TRAIN, EVAL, BELLMAN, DEMO, *OUTCOME_METRICS)   # what dpnlab.report loads
+# Eq. 18 on the task's fixed evaluation set (dpnlab.eval_set): the same transitions for every learner
+BELLMAN_FIXED, BELLMAN_FIXED_NORM = "bellman_error_fixed", "bellman_error_fixed_norm"
+# per target update (dpnlab.diagnostics), drawn by the report's updates.png
+UPDATE_KEYS = ("update/out_min", "update/out_max", "update/loss_last", "update/bellman_error_fixed_norm")
+METRIC_KEYS = (TRAIN, EVAL, BELLMAN, BELLMAN_FIXED, BELLMAN_FIXED_NORM, DEMO, *OUTCOME_METRICS,
+               *UPDATE_KEYS)   # what dpnlab.report loads
 BELLMAN_ITERATIONS = 15                               # Fig. 7 and the summary's bellman_mean
 FINAL_K = 3             # "final": mean of the last 3 iterations (reacher: 450 samples around the paper's ≈ 2000)
 SEED_STATS = {          # the claims' per-seed statistics -> whether a higher value is better
-    "final_train": True, "last_train": True, "train_auc": True, "bellman": False}
+    "final_train": True, "last_train": True, "train_auc": True, "bellman": False, "bellman_fixed": False,
+    "bellman_fixed_norm": False}
+# the Bellman-error statistics: the mean over iterations 1..BELLMAN_ITERATIONS of each metric
+BELLMAN_STATS = {"bellman": BELLMAN, "bellman_fixed": BELLMAN_FIXED, "bellman_fixed_norm": BELLMAN_FIXED_NORM}
 STATES = ("running", "failed", "killed", "diverged", "duplicate")   # counted in the summary
 # params that say where or how fast a run ran, not what it computed: never a group key
 NOT_CONFIG = ("seed", "seeds", "threads", "device", "resume", "note", "learn.stack", "learn.parallel_seeds",
@@ -331,7 +339,7 @@ def _auc(steps: np.ndarray, values: np.ndarray) -> float:
     return float(np.trapezoid(values, steps) / (steps[-1] - steps[0]))
 
 
-def _scores(train: pd.DataFrame, bellman: pd.DataFrame, ended: pd.DataFrame) -> dict[str, list[float]]:
+def _scores(train: pd.DataFrame, bellman: dict[str, pd.DataFrame], ended: pd.DataFrame) -> dict[str, list[float]]:
     """Each ended run's :data:`SEED_STATS` (rows of ``ended`` in order) up to the line's common
     last iteration (of its finished runs; of every ended run when none finished)."""
     done = ended.loc[ended["state"] == "finished", "run_id"]
@@ -344,8 +352,9 @@ def _scores(train: pd.DataFrame, bellman: pd.DataFrame, ended: pd.DataFrame) -> 
         out["final_train"].append(float(values[-FINAL_K:].mean()) if len(values) else math.nan)
         out["last_train"].append(float(values[-1]) if len(values) else math.nan)
         out["train_auc"].append(_auc(steps, values))
-        _, be = _held(bellman[bellman["run_id"] == rid], min(BELLMAN_ITERATIONS, at), hold)
-        out["bellman"].append(float(be.mean()) if len(be) else math.nan)
+        for stat, hist in bellman.items():
+            _, be = _held(hist[hist["run_id"] == rid], min(BELLMAN_ITERATIONS, at), hold)
+            out[stat].append(float(be.mean()) if len(be) else math.nan)
     for key, higher in SEED_STATS.items():   # a seed with nothing finite: the line's worst value
         vals = np.asarray(out[key])
         known = vals[np.isfinite(vals)]
@@ -362,13 +371,14 @@ def claim_summary(runs: pd.DataFrame, metrics: pd.DataFrame, keys: list[str] | N
         runs = runs.assign(variant="")
     metrics = with_iterations(metrics)
     out = summarize(runs, metrics, keys=keys)
-    train, bellman = (history(metrics, k, runs["run_id"]) for k in (TRAIN, BELLMAN))
+    train = history(metrics, TRAIN, runs["run_id"])
+    bellman = {stat: history(metrics, key, runs["run_id"]) for stat, key in BELLMAN_STATS.items()}
     extra = []
     for _, g in groups(runs, keys):
         ended = g[g["state"].isin(("finished", "diverged"))]
         ended = ended.assign(_seed=ended["seed"] if "seed" in ended else np.nan).sort_values("_seed", kind="stable")
         scores = _scores(train[train["run_id"].isin(ended["run_id"])],
-                         bellman[bellman["run_id"].isin(ended["run_id"])], ended)
+                         {k: h[h["run_id"].isin(ended["run_id"])] for k, h in bellman.items()}, ended)
         extra.append({"seed_ids": tuple(ended["_seed"].tolist()),
                       "seed_diverged": tuple((ended["state"] == "diverged").tolist())}
                      | {f"{k}_values": tuple(v) for k, v in scores.items()})

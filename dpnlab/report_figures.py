@@ -330,4 +330,52 @@ def draw_epochs(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
     return fig
 
 
-FIGURES = {"curves.png": draw_curves, "eta.png": draw_eta, "bellman.png": draw_bellman, "epochs.png": draw_epochs}
+def _abs_max(m: pd.DataFrame) -> pd.DataFrame:
+    """max(|min|, |max|) of P (or Q) on D per target update, from the signed extremes logged."""
+    lo = m[m["key"] == "update/out_min"].set_index("step")["value"]
+    hi = m[m["key"] == "update/out_max"].set_index("step")["value"]
+    both = pd.concat([lo.abs(), hi.abs()], axis=1).max(axis=1).sort_index()
+    return pd.DataFrame({"step": both.index, "value": both.to_numpy()})
+
+
+UPDATE_ROWS = (("max |P| or |Q| on D", _abs_max),
+               ("loss, last epoch", lambda m: m[m["key"] == "update/loss_last"].sort_values("step")),
+               ("Eq. 18 on the fixed set / mean |V|",
+                lambda m: m[m["key"] == "update/bellman_error_fixed_norm"].sort_values("step")))
+
+
+def draw_updates(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
+    """``updates.png``: the runaway diagnostics per target update (:mod:`dpnlab.diagnostics`), one
+    thin line per seed, finished and diverged alike (a diverging seed is what this figure is for,
+    drawn dotted), one colour per line: the size of the fitted values, the fit's loss and Eq. 18
+    on the fixed evaluation set, on log axes against the target update's index."""
+    title = "per target update θ⁻ ← θ, one line per seed"
+    runs = runs[~runs["algo"].isin(REFERENCE_ALGOS) & runs["state"].isin(("finished", "diverged"))]
+    runs = runs[runs["run_id"].isin(set(metrics.loc[metrics["key"] == "update/out_max", "run_id"]))]
+    panels = _panels(runs)
+    if not panels:
+        return _empty(title, runs, "no finished or diverged run logged the per-target-update diagnostics")
+    fig, axes = _figure(title, runs, len(UPDATE_ROWS), len(panels))
+    for col, panel in enumerate(panels):
+        for k, (label, g) in enumerate(_lines(_in_panel(runs, panel))):
+            style = _style(label, k)
+            for j, (rid, state) in enumerate(zip(g["run_id"], g["state"])):
+                m = metrics[metrics["run_id"] == rid]
+                for row, (_, series_of) in enumerate(UPDATE_ROWS):
+                    h = series_of(m)
+                    axes[row, col].plot(h["step"], h["value"].abs(), lw=0.9, alpha=0.8, color=style["color"],
+                                        linestyle=":" if state == "diverged" else "-",
+                                        label=f"{label} (n={len(g)})" if j == 0 and row == 0 else None)
+        for row, (what, _) in enumerate(UPDATE_ROWS):
+            ax = axes[row, col]
+            ax.set_yscale("log")
+            ax.set_title(panel_title(panel), fontsize=10)
+            ax.set_xlabel("target update θ⁻ ← θ")
+            ax.set_ylabel(what)
+        if axes[0, col].get_lines():
+            axes[0, col].legend(fontsize=7)
+    return fig
+
+
+FIGURES = {"curves.png": draw_curves, "eta.png": draw_eta, "bellman.png": draw_bellman, "epochs.png": draw_epochs,
+           "updates.png": draw_updates}

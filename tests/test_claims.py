@@ -45,7 +45,8 @@ def _frames(groups: list[dict]) -> tuple[pd.DataFrame, pd.DataFrame]:
             hist += [(rid, "train/avg_reward", st, final - 0.1 * (2 - i)) for i, st in enumerate(STEPS)]
             hist += [(rid, "eval/avg_reward", st, final + 0.5) for st in STEPS]
             if "bellman" in g:
-                hist += [(rid, "bellman_error", st, g["bellman"][s]) for st in STEPS]
+                hist += [(rid, key, st, g["bellman"][s]) for st in STEPS   # Fig. 7 reads the fixed set's
+                         for key in ("bellman_error", "bellman_error_fixed_norm")]
         for state, first_seed, key in (("diverged", 100, "diverged"), ("diverged", 150, "blank"),
                                        ("running", 200, "running")):   # counted, never averaged
             for s in range(g.get(key, 0)):

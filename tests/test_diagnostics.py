@@ -128,3 +128,23 @@ def test_the_fixed_set_is_the_same_for_every_learner(smoke_store):
     import numpy as np
     with np.load(files[0]) as f:
         assert f["actions"].shape == (40,)
+
+
+def test_the_report_draws_each_seed_per_target_update():
+    """updates.png: max(|min P|, |max P|) per target update, one line per seed, the diverged seed too."""
+    import pandas as pd
+
+    from dpnlab.report_figures import draw_updates
+    runs = pd.DataFrame({"run_id": ["a", "b"], "state": ["finished", "diverged"], "task": "reacher", "n_dof": 5,
+                         "algo": "dpn", "init": "none", "eta": 1.0, "variant": "", "seed": [0, 1]})
+    rows = []
+    for rid, lo, hi in (("a", [-1.0, -3.0], [2.0, 2.5]), ("b", [-5.0, -50.0], [4.0, 400.0])):
+        for step, (mn, mx) in enumerate(zip(lo, hi), start=1):
+            rows += [(rid, "update/out_min", step, mn), (rid, "update/out_max", step, mx),
+                     (rid, "update/loss_last", step, 0.1 * step), (rid, "update/bellman_error_fixed_norm", step, 0.5)]
+    metrics = pd.DataFrame(rows, columns=["run_id", "key", "step", "value"])
+    fig = draw_updates(runs, metrics)
+    size = fig.axes[0].get_lines()
+    assert [list(line.get_ydata()) for line in size] == [[2.0, 3.0], [5.0, 400.0]]
+    assert [line.get_linestyle() for line in size] == ["-", ":"]          # the diverged seed dotted
+    assert list(fig.axes[1].get_lines()[0].get_ydata()) == pytest.approx([0.1, 0.2])
