@@ -56,9 +56,10 @@ hydra:
     name: train
     chdir: false
   run:
-    dir: runs/hydra/${now:%Y-%m-%d}/${now:%H-%M-%S}-${task.name}-${algo.name}-${seed_tag:${seed},${seeds}}
+    # -p<pid>: two commands started in one directory within the same second get a dir each
+    dir: runs/hydra/${now:%Y-%m-%d}/${now:%H-%M-%S}-${task.name}-${algo.name}-${seed_tag:${seed},${seeds}}-p${pid:}
   sweep:
-    dir: runs/sweeps/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: runs/sweeps/${now:%Y-%m-%d}/${now:%H-%M-%S}-p${pid:}
     subdir: ${hydra.job.num}-${algo.name}-eta${eta}-${seed_tag:${seed},${seeds}}
   callbacks:
     sweep_summary:

@@ -17,6 +17,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 import hydra
 from hydra import compose, initialize_config_module
+from hydra._internal.utils import get_args_parser
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import HydraException, MissingConfigException
@@ -115,6 +116,7 @@ def preflight(overrides: list[str], multirun: bool = False) -> str | None:
     except HydraException as err:
         return _one_line(err) + _quote_hint(overrides)
     fixed: list[str] = []
+    hydra_keys: list[str] = []
     swept: list[tuple[str, list[str]]] = []
     for o in parsed:
         key = o.get_key_element()
@@ -123,7 +125,9 @@ def preflight(overrides: list[str], multirun: bool = False) -> str | None:
             if isinstance(n, bool) or not isinstance(n, int) or n < 1:
                 return f"hydra.sweeper.n_trials: must be an integer >= 1, got {o.input_line.split('=', 1)[1]!r}"
         if key.lstrip("+~").startswith(("hydra.", "hydra/")) and key != "hydra.searchpath":
-            continue   # launcher/sweeper settings: Hydra checks them itself
+            if not o.is_sweep_override():
+                hydra_keys.append(o.input_line)   # launcher/sweeper settings: composed with Hydra's config below
+            continue
         if multirun and o.is_sweep_override():
             try:
                 values = list(itertools.islice(o.sweep_string_iterator(), MAX_COMBINATIONS))
@@ -138,6 +142,8 @@ def preflight(overrides: list[str], multirun: bool = False) -> str | None:
     choices = [values for _, values in swept if values]
     combos = itertools.islice(itertools.product(*choices), MAX_COMBINATIONS)
     first = _check_composed(fixed + list(next(combos)), first=True)
+    if first is None and hydra_keys:
+        first = _check_hydra(fixed + hydra_keys, multirun)
     if first is None or not swept:
         return first
     errors = [first]
@@ -169,17 +175,41 @@ def _check_composed(overrides: list[str], first: bool) -> str | None:
             cfg = compose("config", overrides=overrides)
         return _unresolvable(cfg) or _invalid(cfg)
     except MissingConfigException as err:   # unknown group option: one line, with the options
-        if not first:
-            return None
-        lines = [ln for ln in str(err).split("Config search path")[0].splitlines() if ln.strip()]
-        options = [ln.strip() for ln in lines if ln.startswith(("\t", " "))]
-        head = [ln.strip().rstrip(":") for ln in lines if not ln.startswith(("\t", " "))
-                and not ln.startswith(("Config search path", "Set the environment"))]
-        return "; ".join(head[:2]) + (f": {', '.join(options)}" if options else "")
+        return _missing_line(err) if first else None
     except (HydraException, ValueError, OmegaConfBaseException) as err:   # ValueError: e.g. `algo=1`
         return _one_line(f"{err}\n{err.__cause__ or ''}") if first else None
     finally:
         GlobalHydra.instance().clear()
+
+
+def _check_hydra(overrides: list[str], multirun: bool) -> str | None:
+    """Hydra's own keys (``hydra.run.dir=``, ``hydra/launcher=``) composed with Hydra's config
+    and the job's dir resolved: a wrong one is one line here, where Hydra would print its
+    message over several lines (and a dir it cannot name after an error in its error handler)."""
+    key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module="dpnlab_conf", version_base=None):
+            cfg = compose("config", overrides=overrides, return_hydra_config=True)
+        OmegaConf.select(cfg, key)   # resolves its interpolations
+    except MissingConfigException as err:
+        return _missing_line(err)
+    except InterpolationResolutionError as err:
+        return None if "HydraConfig was not set" in str(err) else f"{key}: {_one_line(err)}"
+    except (HydraException, ValueError, OmegaConfBaseException) as err:
+        return _one_line(f"{err}\n{err.__cause__ or ''}")
+    finally:
+        GlobalHydra.instance().clear()
+    return None
+
+
+def _missing_line(err: MissingConfigException) -> str:
+    """An unknown option of a config group: Hydra's message on one line, with the options."""
+    lines = [ln for ln in str(err).split("Config search path")[0].splitlines() if ln.strip()]
+    options = [ln.strip() for ln in lines if ln.startswith(("\t", " "))]
+    head = [ln.strip().rstrip(":") for ln in lines if not ln.startswith(("\t", " "))
+            and not ln.startswith(("Config search path", "Set the environment"))]
+    return "; ".join(head[:2]) + (f": {', '.join(options)}" if options else "")
 
 
 def _invalid(cfg) -> str | None:
@@ -216,6 +246,38 @@ def _quote_hint(overrides: list[str]) -> str:
     return ""
 
 
+class _BadOption(Exception):
+    pass
+
+
+def _raise(message: str) -> None:
+    raise _BadOption(message)
+
+
+#: options that print and exit inside Hydra's parser (help, version): left to Hydra as they are
+_PRINTING = ("-h", "--help", "--hydra-help", "--version", "-sc", "--shell-completion")
+
+
+def _split_options(argv: list[str]) -> tuple[list[str], list[str], str | None]:
+    """(Hydra's options, the overrides, an error line) of ``argv``, read by Hydra's own parser in
+    any order (``--cfg job task=tshirt`` too): an unknown option or a bad value of one is one
+    line here, not argparse's usage block."""
+    if not any(a.startswith("-") for a in argv):
+        return [], argv, None
+    printing = [a for a in argv if a.split("=", 1)[0] in _PRINTING]   # they would print here, not in Hydra
+    rest = [a for a in argv if a not in printing]
+    parser = get_args_parser()   # Hydra's parser of @hydra.main's arguments
+    parser.error = _raise
+    try:
+        overrides = list(parser.parse_intermixed_args(rest).overrides)
+    except _BadOption as err:
+        return [], [], str(err)
+    options = list(rest)
+    for item in overrides:
+        options.remove(item)
+    return printing + options, overrides, None
+
+
 def _run_hydra(job_name: str, argv: list[str]) -> int:
     if any(a in ("-v", "--verbose") for a in argv):   # libraries' log lines on the terminal too (dpnlab.logs)
         # first: after an option such as `--cfg job`, Hydra's argparse takes no more overrides
@@ -223,19 +285,19 @@ def _run_hydra(job_name: str, argv: list[str]) -> int:
                 "++hydra.hydra_logging.filters.terminal.everything=true",
                 *(a for a in argv if a not in ("-v", "--verbose"))]
     flags = [a for a in argv if a in ("--multirun", "-m")]
-    if not any(a.startswith("-") and a not in ("--multirun", "-m") for a in argv):
-        problem = preflight([a for a in argv if a not in ("--multirun", "-m")], multirun=len(flags) > 0)
-        if problem:
-            print(f"dpnlab: error: {problem}", file=sys.stderr)
-            return 2
-    flags = [a for a in argv if a in ("--multirun", "-m")]
-    rest = [a for a in argv if a not in ("--multirun", "-m")]
+    options, rest, problem = _split_options([a for a in argv if a not in ("--multirun", "-m")])
+    if not problem and not options:
+        problem = preflight(rest, multirun=len(flags) > 0)
+    if problem:
+        print(f"dpnlab: error: {problem}", file=sys.stderr)
+        return 2
     if not any(a.startswith("hydra/hydra_logging=") for a in rest):
         # Hydra's own lines (and, in a sweep, everything logged outside its jobs: alembic's
         # migrations, optuna's storage) as the job logging does it: dpnlab's on the terminal,
         # all of it in <sweep dir>/multirun.log (conf/hydra/hydra_logging/dpnlab.yaml)
         rest = ["hydra/hydra_logging=dpnlab", *rest]
-    sys.argv = [f"dpnlab {job_name}", *flags, f"hydra.job.name={job_name}", *rest]
+    # options first: Hydra's parser takes the overrides as one run of arguments
+    sys.argv = [f"dpnlab {job_name}", *options, *flags, f"hydra.job.name={job_name}", *rest]
     # the input passed: now the command's modules (torch, MLflow) load
     JobState = _command("dpnlab.commands.common:JobState")
     sweep = importlib.import_module("dpnlab.commands.sweep")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Optional
@@ -33,6 +34,10 @@ def seed_tag(seed: Any, seeds: Any = None) -> str:
 
 
 OmegaConf.register_new_resolver("seed_tag", seed_tag, replace=True)   # conf/config.yaml: hydra.run.dir
+# ``${pid:}``: this process's id in the run and sweep dirs' names, so that two commands started in
+# one directory within the same second never share a dir (the time names it to the second only).
+# Cached in the config (as Hydra's ``${now:}``): a launcher's workers see the dir their parent named.
+OmegaConf.register_new_resolver("pid", lambda: str(os.getpid()), use_cache=True, replace=True)
 
 
 @dataclass
@@ -171,6 +176,10 @@ def validate(cfg: DictConfig | dict) -> Config:
     L = c.learn
     _check(math.isfinite(c.eta) and c.eta > 0, "eta", "must be a finite number > 0", c.eta)
     _check(c.iterations >= 1, "iterations", "must be >= 1", c.iterations)
+    # `resume=$DIR` with DIR unset: a fresh run at the full budget would start silently
+    _check(c.resume is None or bool(str(c.resume).strip()), "resume",
+           "must name a run (its dir, its checkpoint or its MLflow run id), not be empty (an unset shell variable?)",
+           c.resume)
     _check(c.threads >= 1, "threads", "must be >= 1", c.threads)
     for key in ("episodes", "steps", "memory", "target_updates", "epochs", "batch_size", "eval_episodes"):
         _check(getattr(L, key) >= 1, f"learn.{key}", "must be >= 1", getattr(L, key))
@@ -181,7 +190,9 @@ def validate(cfg: DictConfig | dict) -> Config:
     _check(0.0 <= L.gamma < 1.0, "learn.gamma", "must be in [0, 1)", L.gamma)
     _check(math.isfinite(L.lr) and L.lr > 0, "learn.lr", "must be a finite number > 0", L.lr)
     _check(L.diverge_above > 0, "learn.diverge_above", "must be > 0", L.diverge_above)
-    _check(L.loss_threshold >= 0, "learn.loss_threshold", "must be >= 0 (0 = off)", L.loss_threshold)
+    # inf would end every sub-problem after its first epoch: a finite level or 0
+    _check(math.isfinite(L.loss_threshold) and L.loss_threshold >= 0, "learn.loss_threshold",
+           "must be a finite number >= 0 (0 = off)", L.loss_threshold)
     _check(math.isfinite(L.grad_clip) and L.grad_clip >= 0, "learn.grad_clip", "must be a finite number >= 0 (0 = off)",
            L.grad_clip)
     _check(L.eval_set >= -1, "learn.eval_set", "must be >= 0, or -1 for learn.memory", L.eval_set)
@@ -299,7 +310,11 @@ def check_task_kwargs(task: TaskConfig) -> None:
     entry = spec.entry_point
     if isinstance(entry, str):
         module, _, attr = entry.partition(":")
-        entry = getattr(__import__(module, fromlist=[attr]), attr)
+        try:   # a cloth task's module imports mujoco, which reads MUJOCO_GL as it loads
+            entry = getattr(__import__(module, fromlist=[attr]), attr)
+        except Exception as err:
+            raise gl_error(err, task.name) or ConfigError(
+                f"task.env_id: {task.env_id} cannot be loaded ({type(err).__name__}: {err})".splitlines()[0]) from None
     params = inspect.signature(entry.__init__).parameters
     if any(p.kind is p.VAR_KEYWORD for p in params.values()):
         return
@@ -307,6 +322,18 @@ def check_task_kwargs(task: TaskConfig) -> None:
     for key in task.kwargs:
         if key not in known:
             raise ConfigError(f"task.{key}: not a parameter of {task.env_id} (known: {', '.join(known)})")
+
+
+def gl_error(err: BaseException, task: str) -> ConfigError | None:
+    """The one line for an OpenGL backend (``MUJOCO_GL``) that cannot render ``task`` here: a
+    value MuJoCo does not know fails as mujoco loads, one without a display (glfw on a server)
+    at the first frame. None when ``err`` is about something else."""
+    text = f"{type(err).__name__}: {err}"
+    if "MUJOCO_GL" not in text and "GLBackendError" not in text:
+        return None
+    reason = str(err).split("; install", 1)[0].strip().splitlines()[0]
+    return ConfigError(f"MUJOCO_GL: {os.environ.get('MUJOCO_GL', '')!r} cannot render task={task} here ({reason}); "
+                       "use MUJOCO_GL=egl or osmesa, or leave it unset for dpnlab to choose")
 
 
 def key_values(argv: Sequence[str], known: Sequence[str], command: str,

@@ -21,8 +21,9 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
-from dpnlab.config import Config, ConfigError
+from dpnlab.config import Config, ConfigError, gl_error
 from dpnlab.envs import make_env
+from dpnlab.errors import size_text
 from dpnlab.tracking import default_uri, runs_root, sqlite_path
 
 PROBE_SECONDS = 3.0           # one try at a tracking server (MLflow itself retries for minutes)
@@ -31,9 +32,9 @@ MEMORY_FRACTION = 0.9         # of the memory available now, for the local memor
 
 # ---------------------------------------------------------------------------------- this machine
 def check_environment(cfg: Config, obs_shape: tuple[int, ...] | None = None) -> None:
-    """Device, memory, store and artifact location, checked before the run starts."""
+    """Device, the task's renderer, memory, store and artifact location, checked before the run starts."""
     check_device(cfg.device)
-    check_memory(cfg, obs_shape)
+    check_memory(cfg, obs_shape or probe_env(cfg))
     check_store(cfg.tracking.uri)
     check_artifacts(cfg.tracking.uri, cfg.tracking.artifacts)
     warn_threads(cfg.threads)
@@ -73,20 +74,28 @@ def available_memory() -> int | None:
         return None
 
 
-def _size(n: float) -> str:
-    for unit in ("B", "KB", "MB", "GB", "TB", "PB"):
-        if n < 1000:
-            return f"{n:.3g} {unit}"
-        n /= 1000
-    return f"{n:.3g} EB"
+def probe_env(cfg: Config) -> tuple[int, ...]:
+    """The task's env, made and reset once: its observation shape, and proof that what renders
+    its observations works here. A cloth task renders with MuJoCo's OpenGL backend
+    (``MUJOCO_GL``): a value MuJoCo does not know fails on import, one with no display (glfw on
+    a server) on the first frame, each once the run had started."""
+    try:
+        env = make_env(cfg)
+        try:
+            env.reset(seed=0)
+            return tuple(env.observation_space.shape)
+        finally:
+            env.close()
+    except Exception as err:
+        problem = gl_error(err, cfg.task.name)
+        if problem is None:
+            raise
+        raise problem from None
 
 
 def check_memory(cfg: Config, obs_shape: tuple[int, ...] | None) -> None:
     """D (or DQN's replay) is allocated up front as two uint8 image tensors: capacity × 2 × obs."""
-    if obs_shape is None:
-        env = make_env(cfg)
-        obs_shape = tuple(env.observation_space.shape)
-        env.close()
+    obs_shape = obs_shape or probe_env(cfg)
     if cfg.learn.update_every == "step":     # the same capacity rule as dpnlab.loop.Run
         key, capacity = "algo.replay", min(cfg.algo.replay, cfg.total_steps + cfg.learn.demo_samples)
     else:
@@ -96,11 +105,12 @@ def check_memory(cfg: Config, obs_shape: tuple[int, ...] | None) -> None:
     have = available_memory()
     if have is not None and need > MEMORY_FRACTION * have:
         per = f"{n_seeds} seeds × " if n_seeds > 1 else ""
-        raise ConfigError(f"{key}: D needs {_size(need)} ({per}{capacity} transitions × 2 × {math.prod(obs_shape)} B), "
-                          f"more than the {_size(have)} of memory available, got {capacity}")
+        raise ConfigError(f"{key}: D needs {size_text(need)} "
+                          f"({per}{capacity} transitions × 2 × {math.prod(obs_shape)} B), "
+                          f"more than the {size_text(have)} of memory available, got {capacity}")
 
 
-def _writable_target(path: Path) -> str | None:
+def writable_target(path: Path) -> str | None:
     """Why ``path`` (a file or folder to be created) cannot be written, or None."""
     path = Path(path).expanduser()
     if path.exists():
@@ -123,7 +133,7 @@ def check_store(uri: str | None) -> None:
     if db is not None:
         if db.is_dir():
             raise ConfigError(f"tracking.uri: {db} is a folder, not a sqlite file")
-        why = _writable_target(db) or (_writable_target(db.parent) if db.exists() else None)
+        why = writable_target(db) or (writable_target(db.parent) if db.exists() else None)
         if why:
             raise ConfigError(f"tracking.uri: cannot create or write the store {db} ({why})")
         return
@@ -158,7 +168,7 @@ def check_artifacts(uri: str | None, artifacts: str | None) -> None:
         path = runs_root() / "artifacts"
     if path.exists() and not path.is_dir():
         raise ConfigError(f"tracking.artifacts: {path} is a file, not a folder")
-    why = _writable_target(path)
+    why = writable_target(path)
     if why:
         raise ConfigError(f"tracking.artifacts: cannot write artifacts to {path} ({why})")
 

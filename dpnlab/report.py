@@ -376,7 +376,12 @@ def main(argv: list[str]) -> int:
     out = _out_dir(opts.report)
     write(out, runs, metrics, summary, opts, warnings)
     archive.write(out, client, runs)
-    run_id = log_report(opts, out, len(runs))
+    try:
+        run_id = log_report(opts, out, len(runs))
+    except ConfigError as err:   # a read-only store: the report is written, it is not logged
+        print(f"dpnlab: warning: report not logged to the store: {err}", file=sys.stderr)
+        run_id = None
     _print_summary(summary)
-    console.console.print(f"report: {out}\nMLflow run {run_id} in experiment '{REPORTS}' at {opts.uri}")
+    logged = f"MLflow run {run_id} in experiment '{REPORTS}'" if run_id else "not logged to the store"
+    console.console.print(f"report: {out}\n{logged} at {opts.uri}")
     return 0

@@ -55,6 +55,7 @@ from dpnlab.gradcam import (  # noqa: F401  (import_gradcam: the tests reach it 
     overlay,
 )
 from dpnlab.precision import cpu_float_mode
+from dpnlab.preflight import writable_target
 from dpnlab.tracking import Tracker, default_uri, sqlite_path
 
 # the keys (key=value) each command takes
@@ -159,7 +160,11 @@ def build_agent(cfg: Config, state: dict):
     finally:
         env.close()
     agent = agent_class(cfg.algo.family)(cfg, obs_shape, n_actions, resolve_device(cfg.device), cfg.total_steps)
-    agent.load_state_dict(state["agent"])
+    try:
+        agent.load_state_dict(state["agent"])
+    except (RuntimeError, KeyError, ValueError, TypeError) as err:   # weights of another network (shape, keys)
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise InputError(f"run: checkpoint {state['path']}: its network does not match its config ({first})") from None
     return agent
 
 
@@ -217,6 +222,9 @@ def _prepare(argv: Sequence[str], keys: Sequence[str]) -> tuple[dict[str, str], 
     out = Path(args["out"]).resolve() if args.get("out") else loaded.run_dir / "rollout"
     if out.exists() and not out.is_dir():
         raise InputError(f"out: {out} exists and is not a directory")
+    why = writable_target(out)
+    if why:
+        raise InputError(f"out: cannot write to {out} ({why})")
     return args, loaded, out
 
 
@@ -241,6 +249,10 @@ def _command(argv: Sequence[str], body, keys: Sequence[str]) -> int:
     except (InputError, ConfigError) as err:
         print(f"dpnlab: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:   # the pictures could not be written after all (a full disk, a folder gone)
+        print(f"dpnlab: error: out: cannot write to {err.filename or 'the output folder'} ({err.strerror or err})",
+              file=sys.stderr)
+        return 1
     _log(loaded, files)
     for paths in files.values():
         for p in paths:

@@ -16,9 +16,11 @@ from mlflow.tracking import MlflowClient
 
 from dpnlab.config import Config, ConfigError, validate
 from dpnlab.loop import CHECKPOINT, read_checkpoint  # noqa: F401  (CHECKPOINT: the run dir's file)
-from dpnlab.tracking import default_uri
+from dpnlab.tracking import default_uri, open_store, sqlite_path
 
-JOB = "job.json"       # in a run's dir, written at its start: {"run_id", "tracking_uri", "runs_root"}
+# in a run's dir, written before its MLflow run is made and again with its id:
+# {"run_id" (null until the run exists), "tracking_uri", "runs_root", "config" (as a checkpoint holds it)}
+JOB = "job.json"
 PARENT = "parent.json"     # in the sweep dir: the sweep's parent MLflow run {"run_id", "tracking_uri", "experiment"}
 
 
@@ -49,6 +51,57 @@ def locate(target: str, uri: str | None) -> Path:
     if "out_dir" not in tags:
         raise ConfigError(f"resume: MLflow run {target} has no out_dir tag (not a dpnlab run)")
     return Path(tags["out_dir"])
+
+
+def read_state(path: Path) -> dict:
+    """The checkpoint at ``path`` (a run dir or its checkpoint file), or for a run stopped before
+    its first checkpoint (its MLflow run made, or about to be) the state of its start: its config
+    from ``job.json``, iteration 0, ``start: True`` (the run starts again, in the same MLflow run
+    where it has one). Neither: :func:`read_checkpoint`'s error."""
+    path = Path(path)
+    run_dir = path if path.is_dir() else path.parent
+    if not (run_dir / CHECKPOINT).is_file() and (path.is_dir() or path.name == CHECKPOINT):
+        try:
+            job = json.loads((run_dir / JOB).read_text())
+        except (OSError, ValueError):
+            job = None
+        if isinstance(job, dict) and isinstance(job.get("config"), dict):
+            return {"path": str(run_dir / CHECKPOINT), "config": job["config"], "run_id": job.get("run_id"),
+                    "loop": {"iteration": 0}, "start": True}
+    return read_checkpoint(path)
+
+
+def check_store(uri: str, run_id: str | None, key: str = "resume") -> None:
+    """The store ``uri`` exists and holds the run: one :class:`ConfigError` line otherwise, and
+    nothing created (a client of a missing sqlite file would make a new, empty store there)."""
+    db = sqlite_path(uri)
+    if db is not None and not db.is_file():
+        raise ConfigError(f"{key}: the run's store {uri} does not exist (moved or deleted?); "
+                          + (f"MLflow run {run_id} is in it" if run_id else "the run was logged to it"))
+    if run_id is None:
+        return
+    try:
+        open_store(uri).get_run(run_id)
+    except ConfigError:
+        raise
+    except Exception:
+        raise ConfigError(f"{key}: MLflow run {run_id} is not in the store {uri} (moved or replaced?)") from None
+
+
+def find_run(uri: str, out_dir: Path) -> str | None:
+    """The id of the MLflow run whose ``out_dir`` tag is ``out_dir`` (a run killed before its
+    ``job.json`` recorded the id), or None."""
+    where = str(Path(out_dir).resolve())
+    quote = "'" if "'" not in where else '"' if '"' not in where else None
+    if quote is None:
+        return None
+    try:
+        client = open_store(uri)
+        ids = [e.experiment_id for e in client.search_experiments()]
+        found = client.search_runs(ids, f"tags.out_dir = {quote}{where}{quote}", max_results=1) if ids else []
+    except Exception:   # no store, no such run: the run starts afresh
+        return None
+    return found[0].info.run_id if found else None
 
 
 def saved_config(state: dict) -> Config:

@@ -25,6 +25,7 @@ import mlflow
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
+from dpnlab.errors import ConfigError, NoSpace, no_space_left
 from dpnlab.stops import STORE, in_store_call, store_call  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
@@ -33,6 +34,7 @@ T = TypeVar("T")
 RETRY_SECONDS = 120.0
 LOCK_SECONDS = 300.0
 RETRIES = {"count": 0}   # "database is locked" retries in this process (tests and diagnostics read it)
+
 
 def runs_root() -> Path:
     """``<cwd>/runs`` as an absolute path: the default home of the store, artifacts and demos."""
@@ -43,11 +45,13 @@ def default_uri() -> str:
     return f"sqlite:///{runs_root() / 'mlflow.db'}"
 
 
-def _retry(fn: Callable[[], T], what: str) -> T:
+def _retry(fn: Callable[[], T], what: str, where: Path | None = None) -> T:
     """Retry on sqlite's "database is locked" with jittered exponential backoff.
 
     Parallel jobs (joblib, submitit on one node) share one sqlite file; sqlite serialises
-    writers and MLflow surfaces a busy writer as an error instead of waiting.
+    writers and MLflow surfaces a busy writer as an error instead of waiting. A full disk
+    ("database or disk is full", ENOSPC while copying an artifact) is :class:`NoSpace`
+    naming the file (``where``: the store, when the error names none).
     """
     delay, deadline = 0.05, time.monotonic() + RETRY_SECONDS
     with store_call():
@@ -57,6 +61,8 @@ def _retry(fn: Callable[[], T], what: str) -> T:
             except Exception as err:  # MlflowException / sqlalchemy OperationalError
                 text = str(err).lower()
                 stop_by = STORE["stop_by"]      # a stop under way: ending the runs may not take long
+                if no_space_left(err) and not isinstance(err, NoSpace):
+                    raise NoSpace(getattr(err, "filename", None) or where or "the store") from err
                 if ("locked" not in text and "busy" not in text) or \
                         time.monotonic() > (deadline if stop_by is None else min(deadline, stop_by)):
                     raise
@@ -87,7 +93,11 @@ def store_lock(db: Path) -> Iterator[None]:
     except ImportError:  # pragma: no cover
         yield
         return
-    fd = os.open(f"{db}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fd = os.open(f"{db}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:   # a read-only folder: reading the store needs no lock (open_store), writing does
+        raise ConfigError(f"tracking.uri: cannot write the store {db} ({err.strerror}): a read-only store "
+                          "can be read, not written") from None
     try:
         deadline = time.monotonic() + LOCK_SECONDS
         while True:
@@ -128,18 +138,102 @@ def resolve_uri(uri: str | None) -> str:
 
 
 def open_store(uri: str) -> MlflowClient:
-    """A client of ``uri``. A sqlite store is created (schema, migrations) under
-    :func:`store_lock`: every dpnlab process that may create the store (training, ``dpnlab ui``)
-    takes the same lock, so two never migrate one fresh file at once. A fresh file starts as a
-    copy of :func:`schema_template` (MLflow then adds its Default experiment as it always does)."""
+    """A client of ``uri``, or one :class:`ConfigError` line naming the store.
+
+    An existing sqlite store (MLflow's tables in it) is opened without any lock: reading needs
+    none, so a read-only store opens (``dpnlab report``/``claims``). A store still to be made
+    is created (schema, migrations) under :func:`store_lock`: every dpnlab process that may
+    create the store (training, ``dpnlab ui``) takes the same lock, so two never migrate one
+    fresh file at once. A fresh file starts as a copy of :func:`schema_template` (MLflow then
+    adds its Default experiment as it always does); a copy MLflow cannot open is removed with
+    the template, and MLflow creates the store itself."""
     db = sqlite_path(uri)
     if db is None:
         return MlflowClient(tracking_uri=uri)
+    if _store_state(db) == "store":
+        return _client(uri)
     db.parent.mkdir(parents=True, exist_ok=True)
     with store_call(), store_lock(db):   # MlflowClient builds the store (schema, migrations) here
-        if not db.exists() or db.stat().st_size == 0:
-            _start_from_template(db)
+        copied = False
+        if _store_state(db) == "fresh":
+            copied = _start_from_template(db)
+        try:
+            return _client(uri)
+        except ConfigError:
+            if not copied:
+                raise
+        log.warning("the store template made a store MLflow cannot open: it is removed, MLflow creates %s", db)
+        _forget_engine(uri)
+        db.unlink(missing_ok=True)
+        _drop_template()
+        return _client(uri)
+
+
+def _client(uri: str) -> MlflowClient:
+    try:
         return _retry(lambda: MlflowClient(tracking_uri=uri), "open store")
+    except Exception as err:   # a DatabaseError, an out-of-date schema, a store MLflow cannot migrate
+        raise ConfigError(f"tracking.uri: cannot open the store {uri} ({_first_line(err)})") from None
+
+
+def _forget_engine(uri: str) -> None:
+    """Close MLflow's cached engine of ``uri`` (it keeps one per URI for the process): the next
+    client then opens the file at that path anew, not the one just removed."""
+    try:
+        from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+        engine = SqlAlchemyStore._engine_map.pop(uri, None)
+        if engine is not None:
+            engine.dispose()
+    except Exception as err:  # pragma: no cover  (an MLflow without the cache)
+        log.debug("engine of %s not closed: %s", uri, err)
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0]}" if text else type(err).__name__
+
+
+def _store_state(db: Path) -> str:
+    """``fresh`` (no file, or an empty one), ``store`` (MLflow's tables are there) or ``partial``
+    (a store MLflow began and did not finish: it completes it). Read without writing; a file
+    that is not a store MLflow made is a :class:`ConfigError` (MLflow would add its tables to
+    any sqlite file, and fail on anything else with a traceback)."""
+    if db.is_dir():
+        raise ConfigError(f"tracking.uri: {db} is a folder, not a sqlite file")
+    if not db.exists() or db.stat().st_size == 0:
+        return "fresh"
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+        try:
+            tables = {name for (name,) in con.execute("select name from sqlite_master where type = 'table'")}
+        finally:
+            con.close()
+    except sqlite3.Error as err:
+        raise ConfigError(f"tracking.uri: {db} is not an MLflow store ({err})") from None
+    expected = _mlflow_tables()
+    if expected and expected <= tables and "alembic_version" in tables:
+        return "store"
+    if tables and "alembic_version" not in tables and not tables & (expected or {"experiments", "runs"}):
+        raise ConfigError(f"tracking.uri: {db} is a sqlite file without MLflow's tables (not an MLflow store)")
+    return "partial"
+
+
+def _mlflow_tables() -> set[str]:
+    """The tables of this MLflow's schema (its ORM's), as MLflow itself checks a store."""
+    try:
+        from mlflow.store.db.utils import Base  # imports every ORM module: the table list is complete
+        return set(Base.metadata.tables)
+    except Exception:  # pragma: no cover  (an MLflow without it: MLflow's own check decides)
+        return set()
+
+
+def _schema_head() -> str | None:
+    """The alembic head revision of this MLflow's migrations (None where it cannot be read)."""
+    try:
+        from mlflow.store.db.utils import _get_latest_schema_revision
+        return _get_latest_schema_revision()
+    except Exception:  # pragma: no cover
+        return None
 
 
 # ------------------------------------------------------------------ a fresh store in 0.1 s
@@ -192,19 +286,38 @@ def schema_template() -> Path | None:
 
 
 def _is_schema(path: Path) -> bool:
-    """``path`` is an intact sqlite file with MLflow's tables and a migration head."""
+    """``path`` is an intact sqlite file with this MLflow's tables at its migration head and no
+    experiment: a file that merely looks like one (an ``alembic_version`` row, an empty
+    ``experiments`` table) would be copied into every new store."""
     if not path.is_file():
         return False
     try:
-        con = sqlite3.connect(path)
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
         try:
-            return con.execute("pragma quick_check").fetchone() == ("ok",) and \
-                len(con.execute("select version_num from alembic_version").fetchall()) == 1 and \
-                con.execute("select count(*) from experiments").fetchone() == (0,)
+            if con.execute("pragma quick_check").fetchone() != ("ok",):
+                return False
+            heads = [v for (v,) in con.execute("select version_num from alembic_version")]
+            tables = {name for (name,) in con.execute("select name from sqlite_master where type = 'table'")}
+            empty = con.execute("select count(*) from experiments").fetchone() == (0,)
         finally:
             con.close()
     except sqlite3.Error:
         return False
+    head = _schema_head()
+    return len(heads) == 1 and (head is None or heads[0] == head) and _mlflow_tables() <= tables and empty
+
+
+def _drop_template() -> None:
+    """Remove the template (it made a store MLflow could not open): the next fresh store rebuilds it."""
+    root = cache_dir()
+    if root is None:
+        return
+    template = root / f"mlflow-{mlflow.__version__}-schema.db"
+    try:
+        with store_lock(template):
+            template.unlink(missing_ok=True)
+    except (OSError, ConfigError) as err:
+        log.debug("store template %s not removed: %s", template, err)
 
 
 def _start_from_template(db: Path) -> bool:
@@ -238,6 +351,10 @@ class Tracker:
         if self.uri.startswith("sqlite:"):
             self._artifact_location = (Path(artifacts).resolve() if artifacts else runs_root() / "artifacts").as_uri()
 
+    def _call(self, fn: Callable[[], T], what: str) -> T:
+        """A store call (:func:`_retry`); a full disk under the store or the artifacts is :class:`NoSpace`."""
+        return _retry(fn, what, where=self._db)
+
     def experiment_id(self) -> str:
         def get_or_create() -> str:
             exp = self.client.get_experiment_by_name(self.experiment_name)
@@ -251,36 +368,44 @@ class Tracker:
                     raise
                 return exp.experiment_id
         if self._db is None:
-            return _retry(get_or_create, "experiment")
+            return self._call(get_or_create, "experiment")
         with store_lock(self._db):       # no create/create race between parallel jobs
-            return _retry(get_or_create, "experiment")
+            return self._call(get_or_create, "experiment")
 
     def start(self, run_name: str, params: dict[str, str], tags: dict[str, str]) -> str:
-        from mlflow.entities import Param
         with store_call():   # one call: a stop during it arrives once run_id is known (the guard ends that run)
             exp_id = self.experiment_id()
-            run = _retry(lambda: self.client.create_run(exp_id, run_name=run_name, tags=tags), "create_run")
+            run = self._call(lambda: self.client.create_run(exp_id, run_name=run_name, tags=tags), "create_run")
             self.run_id = run.info.run_id
-            items = [Param(k, v[:6000]) for k, v in params.items()]
-            for i in range(0, len(items), 100):
-                _retry(lambda chunk=items[i:i + 100]: self.client.log_batch(self.run_id, params=chunk), "params")
+            self.log_params(params)
         return self.run_id
+
+    def log_params(self, params: dict[str, str], only_missing: bool = False) -> None:
+        """The run's params, 100 a request; ``only_missing``: those the run lacks (a run whose
+        start a kill cut short is started again: MLflow refuses a param changed)."""
+        from mlflow.entities import Param
+        if only_missing:
+            have = self._call(lambda: self.client.get_run(self.run_id).data.params, "get_run")
+            params = {k: v for k, v in params.items() if k not in have}
+        items = [Param(k, v[:6000]) for k, v in params.items()]
+        for i in range(0, len(items), 100):
+            self._call(lambda chunk=items[i:i + 100]: self.client.log_batch(self.run_id, params=chunk), "params")
 
     def attach(self, run_id: str) -> None:
         """Continue an existing run (resume): params are immutable and are not logged again."""
         self.run_id = run_id
-        _retry(lambda: self.client.update_run(run_id, status="RUNNING"), "update_run")
+        self._call(lambda: self.client.update_run(run_id, status="RUNNING"), "update_run")
 
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
         """All of an iteration's metrics in one request."""
         ts = int(time.time() * 1000)
         batch = [Metric(k, float(v), ts, step) for k, v in metrics.items()]
-        _retry(lambda: self.client.log_batch(self.run_id, metrics=batch), "metrics")
+        self._call(lambda: self.client.log_batch(self.run_id, metrics=batch), "metrics")
 
     def log_missing(self, history: list[dict]) -> int:
         """Log the checkpointed iterations whose metrics the store lacks (resume after a kill
         between the checkpoint and the metric write): no step missing, none duplicated."""
-        have = {m.step for m in _retry(lambda: self.client.get_metric_history(self.run_id, "train/avg_reward"),
+        have = {m.step for m in self._call(lambda: self.client.get_metric_history(self.run_id, "train/avg_reward"),
                                        "history")}
         missing = [h for h in history if h["step"] not in have]
         for h in missing:
@@ -289,20 +414,21 @@ class Tracker:
 
     def set_tags(self, tags: dict[str, str]) -> None:
         from mlflow.entities import RunTag
-        _retry(lambda: self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()]), "tags")
+        batch = [RunTag(k, str(v)) for k, v in tags.items()]
+        self._call(lambda: self.client.log_batch(self.run_id, tags=batch), "tags")
 
     def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
         if Path(path).is_dir():
-            _retry(lambda: self.client.log_artifacts(self.run_id, str(path), artifact_path), "artifacts")
+            self._call(lambda: self.client.log_artifacts(self.run_id, str(path), artifact_path), "artifacts")
         else:
-            _retry(lambda: self.client.log_artifact(self.run_id, str(path), artifact_path), "artifact")
+            self._call(lambda: self.client.log_artifact(self.run_id, str(path), artifact_path), "artifact")
 
     def artifact_uri(self) -> str:
-        return _retry(lambda: self.client.get_run(self.run_id).info.artifact_uri, "get_run")
+        return self._call(lambda: self.client.get_run(self.run_id).info.artifact_uri, "get_run")
 
     def status(self) -> str:
-        return _retry(lambda: self.client.get_run(self.run_id).info.status, "get_run")
+        return self._call(lambda: self.client.get_run(self.run_id).info.status, "get_run")
 
     def finish(self, status: str = "FINISHED") -> None:
         if self.run_id is not None:
-            _retry(lambda: self.client.set_terminated(self.run_id, status=status), "terminate")
+            self._call(lambda: self.client.set_terminated(self.run_id, status=status), "terminate")

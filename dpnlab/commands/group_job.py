@@ -24,7 +24,9 @@ from dpnlab.commands.guard import LOCK, run_dir_lock
 from dpnlab.commands.phases import train_members, write_summary
 from dpnlab.commands.resume import resolve_resume
 from dpnlab.config import Config, ConfigError
+from dpnlab.errors import NoSpace
 from dpnlab.loop import CHECKPOINT
+from dpnlab.runs import find_run
 from dpnlab.tracking import Tracker, open_store, store_call
 
 GROUP = "group.json"   # in a group job's dir: {"group", "seeds", "dirs"}; each seed's run lives in seed<s>/
@@ -68,7 +70,7 @@ def train_group(cfg: Config, out_dir: Path | None = None,
                 if specs:
                     for m in train_members(cfg, specs, group_tags=tags):
                         write_summary(m)
-            except KeyboardInterrupt as err:
+            except (KeyboardInterrupt, NoSpace) as err:
                 err.out_dir = out_dir          # the resume hint names the group
                 raise
     except BaseException:
@@ -200,8 +202,8 @@ def _end_orphan(seed_dir: Path) -> None:
         return
     try:
         t = Tracker(job["tracking_uri"], "unused")
-        t.run_id = job["run_id"]
-        if t.status() == "RUNNING":
+        t.run_id = job.get("run_id") or find_run(job["tracking_uri"], seed_dir)   # killed before job.json had it
+        if t.run_id is not None and t.status() == "RUNNING":
             t.set_tags({"status": "killed", "ended_in": "start", "restarted": "resume= started the seed afresh "
                         "(no checkpoint)"})
             t.finish("KILLED")

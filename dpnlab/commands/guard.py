@@ -28,7 +28,7 @@ from pathlib import Path
 from types import FrameType
 
 from dpnlab import stops
-from dpnlab.errors import Diverged, RunBusy  # noqa: F401  (RunBusy: re-exported)
+from dpnlab.errors import Diverged, NoSpace, RunBusy  # noqa: F401  (RunBusy: re-exported)
 
 log = logging.getLogger("dpnlab")
 
@@ -215,11 +215,24 @@ def interrupted_line(err: KeyboardInterrupt) -> tuple[str, int]:
     if not run_ids and getattr(err, "run_id", None):
         run_ids = [err.run_id]
     if run_ids:
-        resumable = out_dir and any((Path(out_dir) / f).is_file() for f in ("checkpoint.pt", "group.json"))
-        where = f"; resume: dpnlab train resume={out_dir}" if resumable else ""
+        where = f"; resume: dpnlab train resume={out_dir}" if _resumable(out_dir) else ""
         runs = f"run {run_ids[0]}" if len(run_ids) == 1 else f"runs {', '.join(run_ids)}"
         return f"dpnlab: interrupted ({name}): MLflow {runs} marked KILLED{where}", code
     return f"dpnlab: interrupted ({name})", code
+
+
+def _resumable(out_dir: Path | None) -> bool:
+    """``resume=<out_dir>`` continues it: a checkpoint, a group, or the start record of a run
+    stopped before its first checkpoint (``job.json``)."""
+    return bool(out_dir) and any((Path(out_dir) / f).is_file() for f in ("checkpoint.pt", "group.json", "job.json"))
+
+
+def no_space_line(err: NoSpace) -> str:
+    """The one line of a full disk (without ``dpnlab: error:``): the path, the space, what to do."""
+    out_dir = getattr(err, "out_dir", None)
+    ended = "its MLflow run is marked FAILED; " if getattr(err, "run_ids", None) else ""
+    then = f"resume: dpnlab train resume={out_dir}" if _resumable(out_dir) else "start it again"
+    return f"{err}: {ended}free some space, then {then}"
 
 
 class Phase:
@@ -270,6 +283,10 @@ def ended_run(tracker, out_dir: Path, phase: Phase) -> Iterator[None]:
         raise
     except BaseException as err:
         tags["error"] = f"{type(err).__name__}: {err}".splitlines()[0][:500] if str(err) else type(err).__name__
+        if isinstance(err, NoSpace):     # its line names the run dir to resume (a group's: the group's)
+            err.out_dir = getattr(err, "out_dir", None) or out_dir
+            if tracker.run_id is not None:
+                err.run_ids = [*getattr(err, "run_ids", []), tracker.run_id]
         raise
     finally:
         tags["ended_in"] = phase.name
@@ -324,13 +341,15 @@ HYDRA_FILES = {".hydra", LOCK}
 def discard_hydra_dir(out_dir: Path, job_name: str) -> bool:
     """Remove a Hydra run dir that holds nothing but Hydra's own files (its ``.hydra/`` and the
     job log), and the empty folders above it up to the working directory: a command that stopped
-    on a config error, or a resume whose output went to the checkpoint's dir, leaves no trace."""
+    on a config error, or a resume whose output went to the checkpoint's dir, leaves no trace.
+    A dir whose lock a live run holds is left alone: it is that run's (run dirs are named per
+    process, ``-p<pid>``, but ``hydra.run.dir=`` may name one dir for two commands)."""
     out_dir, cwd = Path(out_dir).resolve(), Path.cwd().resolve()
     if not out_dir.is_dir() or (out_dir / "checkpoint.pt").exists() or out_dir in (cwd, *cwd.parents):
         return False   # never the working directory (hydra.run.dir=.) or a folder above it
     names = {p.name for p in out_dir.iterdir()}
-    if not names <= HYDRA_FILES | {f"{job_name}.log"}:
-        return False
+    if not names <= HYDRA_FILES | {f"{job_name}.log"} or _held_by_another(out_dir / LOCK):
+        return False   # a live run's dir (one that shares this name), never ours to remove
     shutil.rmtree(out_dir, ignore_errors=True)
     parent = out_dir.parent
     while parent != cwd and cwd in parent.parents:
@@ -340,6 +359,22 @@ def discard_hydra_dir(out_dir: Path, job_name: str) -> bool:
             break
         parent = parent.parent
     return True
+
+
+def _held_by_another(lock: Path) -> bool:
+    """Whether another live process holds ``lock`` (:func:`run_dir_lock`)."""
+    try:
+        import fcntl
+        fd = os.open(lock, os.O_RDWR)
+    except (ImportError, OSError):   # no lock file (or no flock): nobody holds it
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
 
 
 def discard_own_dir(multirun: bool) -> None:

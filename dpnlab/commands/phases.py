@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -23,10 +24,14 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
+from omegaconf import OmegaConf
+
 from dpnlab import console
 from dpnlab.commands.common import JOB, SUMMARY, hydra_tags
-from dpnlab.commands.guard import Phase, ended_run
+from dpnlab.commands.guard import Phase, deferred_signals, ended_run
 from dpnlab.config import Config, ConfigError, to_flat_params
+from dpnlab.errors import NoSpace, free_bytes, no_space_left
 from dpnlab.figures import run_title, save_strip
 from dpnlab.group import Group
 from dpnlab.loop import CHECKPOINT, Run
@@ -34,6 +39,7 @@ from dpnlab.metrics import Diverged
 from dpnlab.tracking import Tracker, git_commit, runs_root
 
 log = logging.getLogger("dpnlab")
+BUDGET_TAG = "dpnlab.iterations"   # the run's budget I now: params.iterations stays what it started with
 
 
 @dataclass
@@ -77,6 +83,8 @@ def _tracker(cfg: Config) -> Tracker:
     """The run's store entry; a store that cannot be opened is one line, before any run exists."""
     try:
         return Tracker(cfg.tracking.uri, cfg.tracking.experiment or cfg.task.experiment, cfg.tracking.artifacts)
+    except ConfigError:
+        raise
     except Exception as err:
         raise ConfigError(f"tracking.uri: cannot open the store {cfg.tracking.uri} "
                           f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
@@ -155,7 +163,7 @@ def run_phases(cfg: Config, members: Sequence[Member], group_tags: dict[str, str
                     try:
                         # checkpoint first, then metrics: a kill in between is repaired on resume
                         m.phase("checkpoint")
-                        m.run.save_checkpoint(m.out_dir / CHECKPOINT, m.tracker.run_id)
+                        save_checkpoint(m)
                         m.phase("metrics")
                         m.tracker.log_metrics(out, step=m.run.state.samples)
                         for index, values in m.run.update_metrics():   # per target update (dpnlab.diagnostics)
@@ -226,23 +234,94 @@ def _diverged(m: Member, err: Exception, cfg: Config) -> None:
 
 def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
     """A new MLflow run of ``cfg`` (the member's: params, tags, job.json, the iteration-0
-    checkpoint), or the resumed one."""
-    run, tracker = m.run, m.tracker
-    if m.resume_state is not None:
+    checkpoint), or the resumed one. Temp files a kill left in the dir are removed first."""
+    run, tracker, state = m.run, m.tracker, m.resume_state
+    for stale in m.out_dir.glob("tmp*.pt.tmp"):   # a checkpoint write cut by kill -9 (the dir is locked: ours)
+        stale.unlink(missing_ok=True)
+    if state is not None and not state.get("start"):
         m.phase("resume")
-        run.load_checkpoint(m.resume_state)
-        tracker.attach(m.resume_state["run_id"])
+        try:
+            run.load_checkpoint(state)
+        except (RuntimeError, KeyError, ValueError, TypeError) as err:   # before the run is touched
+            raise ConfigError(f"checkpoint {state['path']}: its network or memory does not match its config "
+                              f"({str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__})"
+                              ) from None
+        tracker.attach(state["run_id"])
         tracker.log_missing(run.state.history)
+        tracker.set_tags({BUDGET_TAG: str(cfg.iterations)})   # MLflow params are immutable: the budget now
         return
     c = cfg
     name = f"{c.algo.name}-eta{c.eta:g}-s{c.seed}"
     tags = {"mlflow.source.git.commit": git_commit(), "git_commit": git_commit(), "algo": c.algo.name,
-            "task": c.task.name, "init": c.init.name, "status": "running",
+            "task": c.task.name, "init": c.init.name, "status": "running", BUDGET_TAG: str(c.iterations),
             "out_dir": str(m.out_dir.resolve()), **hydra_tags(), **group_tags}
-    tracker.start(name, to_flat_params(c), tags)
-    (m.out_dir / JOB).write_text(json.dumps({"run_id": tracker.run_id, "tracking_uri": tracker.uri,
-                                             "runs_root": str(run.root)}))
-    run.save_checkpoint(m.out_dir / CHECKPOINT, tracker.run_id)   # iteration 0: resumable from here on
+    need_space(m.out_dir / CHECKPOINT, checkpoint_bytes(run))   # before the run exists: nothing to end
+    # From its making to its first checkpoint a run has nothing to resume from: a stop waits for the
+    # checkpoint; job.json (the config, then the run id) lets a resume after kill -9 start it again.
+    with deferred_signals():
+        _write_job(m, c, state.get("run_id") if state else None)
+        if state is not None and state.get("run_id"):   # stopped before its first checkpoint: its own run again
+            tracker.attach(state["run_id"])
+            tracker.log_params(to_flat_params(c), only_missing=True)
+            tracker.set_tags(tags)
+        else:
+            tracker.start(name, to_flat_params(c), tags)
+        _write_job(m, c, tracker.run_id)
+        save_checkpoint(m)   # iteration 0: resumable from here on
+
+
+def _write_job(m: Member, cfg: Config, run_id: str | None) -> None:
+    """``job.json`` (:data:`dpnlab.runs.JOB`), written whole or not at all (by rename)."""
+    job = {"run_id": run_id, "tracking_uri": m.tracker.uri, "runs_root": str(m.run.root),
+           "config": OmegaConf.to_container(OmegaConf.structured(cfg))}
+    part = m.out_dir / f".{JOB}.part"
+    part.write_text(json.dumps(job))
+    os.replace(part, m.out_dir / JOB)
+
+
+# ---------------------------------------------------------------------------------- disk space
+SPACE_MARGIN = 8 * 2**20   # left free beside a checkpoint: the store's next writes (the run's end) need room
+
+
+def checkpoint_bytes(run: Run) -> int:
+    """About the bytes of the run's next checkpoint: its nets' and optimisers' tensors and the
+    transitions in D (what :meth:`dpnlab.loop.Run.state_dict` saves, without copying it)."""
+    def size(x) -> int:
+        if isinstance(x, torch.Tensor):
+            return x.nelement() * x.element_size()
+        if isinstance(x, dict):
+            return sum(size(v) for v in x.values())
+        if isinstance(x, (list, tuple)):
+            return sum(size(v) for v in x)
+        return 0
+    memory = run.memory
+    n = len(memory)
+    slots = sum(size(getattr(memory, k, None)[:n]) for k in ("obs", "next_obs", "actions", "rewards", "terminated")
+                if isinstance(getattr(memory, k, None), torch.Tensor))
+    return size(run.agent.state_dict()) + slots
+
+
+def need_space(path: Path, need: int) -> None:
+    """:class:`NoSpace` unless ``need`` bytes and :data:`SPACE_MARGIN` are free where ``path`` goes."""
+    free = free_bytes(path.parent)
+    if free is not None and free < need + SPACE_MARGIN:
+        raise NoSpace(path, need + SPACE_MARGIN)
+
+
+def save_checkpoint(m: Member) -> None:
+    """The member's checkpoint, atomically (:meth:`dpnlab.loop.Run.save_checkpoint`), on a disk
+    that has the room (checked first, so a full disk leaves the last checkpoint whole and room
+    for the store to record the run's end); a write the disk ran out under is :class:`NoSpace`."""
+    path, need = m.out_dir / CHECKPOINT, checkpoint_bytes(m.run)
+    need_space(path, need)
+    try:
+        m.run.save_checkpoint(path, m.tracker.run_id)
+    except Exception as err:
+        free = free_bytes(m.out_dir)
+        # torch's zip writer says "unexpected pos" where the disk filled under it
+        if no_space_left(err) or (free is not None and free < need + SPACE_MARGIN):
+            raise NoSpace(path, need + SPACE_MARGIN) from None
+        raise
 
 
 def _initialise(members: Sequence[Member], group: Group, cfg: Config) -> None:
@@ -261,7 +340,7 @@ def _initialise(members: Sequence[Member], group: Group, cfg: Config) -> None:
         try:
             if i in diverged:
                 raise diverged[i]
-            m.run.save_checkpoint(m.out_dir / CHECKPOINT, m.tracker.run_id)
+            save_checkpoint(m)
             init_metrics = {"init/loss": m.run.init_loss,   # the demonstrator's level: a reference line of the report
                             "demo/avg_reward": float(m.run.demo_batch.rewards.float().mean())}
             m.tracker.set_tags({"demo_source": str(m.run.demo_source)})

@@ -4,14 +4,18 @@ The lookup (MLflow run id, run dir, checkpoint file) and the config rebuilt from
 checkpoint are :mod:`dpnlab.runs`' (``dpnlab rollout`` uses the same); here is what a resume
 adds: which keys may change, and a command line that contradicts the checkpoint is an error.
 A group's resume (``resume=<group dir>``) is :func:`dpnlab.commands.group_job.resolve_group_resume`,
-one :func:`resolve_resume` per seed.
+one :func:`resolve_resume` per seed. A run stopped between the making of its MLflow run and its
+first checkpoint resumes from its start (:func:`dpnlab.runs.read_state`), in that MLflow run.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from dpnlab import runs
 from dpnlab.config import Config, ConfigError, to_flat_params
-from dpnlab.loop import read_checkpoint
+from dpnlab.preflight import probe_server
+from dpnlab.tracking import default_uri
 
 # may change on resume; the rest is the checkpoint's
 RESUMABLE = {"resume", "iterations", "device", "threads", "flush_denormal", "learn.stack", "learn.parallel_seeds"}
@@ -22,7 +26,7 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
     the config to continue with: the checkpoint's own, except for :data:`RESUMABLE` keys.
     A key given on the command line that contradicts the checkpoint is an error (``seeds``, and
     with ``group`` ``seed``, are the group's: :func:`resolve_group_resume`)."""
-    state = read_checkpoint(runs.locate(str(cfg.resume), cfg.tracking.uri))
+    state = runs.read_state(runs.locate(str(cfg.resume), cfg.tracking.uri))
     old = runs.saved_config(state)
     now_flat, old_flat = to_flat_params(cfg), to_flat_params(old)
     if not group and cfg.seeds and any(item.lstrip("+~").split("=", 1)[0] == "seeds" for item in explicit):
@@ -47,9 +51,23 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
                                   f"{old_flat.get(key)}): a resumed run keeps its own config; drop {preset}")
     if not old.tracking.uri:   # a checkpoint from before the URI was recorded: the job's own file has it
         old.tracking.uri = runs.job_uri(state) or old.tracking.uri
+    _check_store(old.tracking.uri or default_uri(), state)
     given = {item.split("=", 1)[0] for item in explicit}
     for key in sorted((RESUMABLE - {"resume"}) & given):   # a checkpoint without a newer key has its default
         group, _, name = key.rpartition(".")
         setattr(getattr(old, group) if group else old, name, getattr(getattr(cfg, group) if group else cfg, name))
     old.resume = cfg.resume
     return old, state
+
+
+def _check_store(uri: str, state: dict) -> None:
+    """The run's store is where the checkpoint says and holds the run, before anything is made:
+    a store that moved would otherwise be created anew, empty, where it was. A run stopped
+    before its ``job.json`` had its id is looked up by its dir (``start`` states)."""
+    if uri.startswith(("http://", "https://")):
+        probe_server(uri)
+    if state.get("start") and not state.get("run_id"):
+        runs.check_store(uri, None)
+        state["run_id"] = runs.find_run(uri, Path(state["path"]).parent)
+        return
+    runs.check_store(uri, state.get("run_id"))

@@ -25,13 +25,14 @@ from dpnlab.commands.guard import (
     discard_own_dir,
     handlers_installed,
     interrupted_line,
+    no_space_line,
     run_dir_lock,
     signal_handlers,
 )
 from dpnlab.commands.phases import train_members, write_summary
 from dpnlab.commands.resume import resolve_resume
 from dpnlab.config import Config, ConfigError, validate
-from dpnlab.errors import DemoError, Diverged
+from dpnlab.errors import DemoError, Diverged, NoSpace
 from dpnlab.preflight import check_environment
 from dpnlab.tracking import open_store, resolve_uri
 from dpnlab.tune import JobResult  # a dict whose float() is the objective (hydra-optuna-sweeper)
@@ -133,6 +134,12 @@ def _entry(dcfg: DictConfig, worker: bool) -> dict[str, Any] | None:
             discard_own_dir(multirun)
             fail(str(err))
         summary = {"status": "invalid", "error": str(err)}
+    except NoSpace as err:   # a full disk under the checkpoint, the store or the artifacts: the run ended FAILED
+        msg = no_space_line(err)
+        if not multirun:
+            discard_own_dir(multirun)
+            fail(msg, code=1)
+        summary = {"status": "failed", "error": msg}
     except Diverged as err:
         where = "during demo initialisation" if err.iteration == 0 else f"at iteration {err.iteration}"
         msg = f"diverged {where}: {err.reason} (MLflow run marked FAILED)"
