@@ -43,6 +43,9 @@ from dpnlab.verdict_stats import ALPHA
 
 DPNS: tuple[Line, ...] = (("ddpn", "none"), ("dpn", "none"))
 DQNS: tuple[Line, ...] = (("dueling_dqn", "none"), ("dqn", "none"))
+# the DQNs under Algorithm 1's schedule and DPN's loss, in either reading (per episode, per iteration)
+SAME_SCHEDULE: tuple[Line, ...] = (("dueling_dqn_episode", "none"), ("dqn_episode", "none"),
+                                   ("dueling_dqn_iteration", "none"), ("dqn_iteration", "none"))
 U_SCAN = ("task", "n_dof", "samples", "variant_but_u")  # the cells of a U scan, across experiments
 NOT_LEARNING = ("random",)                              # a level to beat, not a baseline of "only DDPN ..."
 STATS = {"final_train": f"train/avg_reward, final: mean of the last {FINAL_K} iterations per seed",
@@ -114,8 +117,8 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("fig7_lower_bellman", "7", "DPN/DDPN have a lower Bellman error than DQN/DDQN", "reacher",
           DPNS, DQNS, "bellman_fixed_norm", "compare", "below"),
     Claim("fig7_lower_bellman_same_schedule", "7", "… also against DQN/DDQN under DPN's schedule and loss (the "
-          "_episode lines: only the target differs)", "reacher",
-          DPNS, (("dueling_dqn_episode", "none"), ("dqn_episode", "none")), "bellman_fixed_norm", "compare", "below"),
+          "_episode and _iteration lines: only the target differs)", "reacher",
+          DPNS, SAME_SCHEDULE, "bellman_fixed_norm", "compare", "below"),
     Claim("u_dpn_above_dqn", "5", "DPN/DDPN above DQN/DDQN, at every U of a U scan (the budget effect)",
           "reacher",
           DPNS, DQNS, "final_train", "by_u", "above", context=U_SCAN),

@@ -160,7 +160,7 @@ def test_intervals_bracket_the_mean(written):
 
 def test_files_markdown_and_report_run(written, store):
     out = written["out"]
-    for name in ("curves.png", "eta.png", "bellman.png", "epochs.png", "summary.csv", "summary.md"):
+    for name in ("curves.png", "eta.png", "bellman.png", "epochs.png", "updates.png", "summary.csv", "summary.md"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     md = (out / "summary.md").read_text()
     assert "| task" in md and "final_train_mean" in md and NOTE in md
@@ -171,7 +171,7 @@ def test_files_markdown_and_report_run(written, store):
     assert runs[0].data.params["report.experiment"] == "synth"
     assert runs[0].data.params["report.threshold"] == "-0.65"
     logged = {f.path for f in client.list_artifacts(runs[0].info.run_id)}
-    assert logged == {"curves.png", "eta.png", "bellman.png", "epochs.png", "summary.csv", "summary.md",
+    assert logged == {"curves.png", "eta.png", "bellman.png", "epochs.png", "updates.png", "summary.csv", "summary.md",
                       "runs.csv", "metrics.csv.gz"}
 
 

@@ -1,0 +1,5 @@
+# @package _global_
+# One line of a figure: algo=dqn_iteration init=none (Table 1's reading of Algorithm 1).
+defaults:
+  - override /algo: dqn_iteration
+  - override /init: none
