@@ -1,4 +1,4 @@
-"""dpnlab among the tools people already use (issue 9): the bare ``mlflow ui``, a user's own
+"""dpnlab among the tools people already use: the bare ``mlflow ui``, a user's own
 ``tasks.py`` and ``conf/``, the envs from any gymnasium client (and Stable-Baselines3), η
 searched by hydra-optuna-sweeper, and a terminal free of library log lines.
 
@@ -89,7 +89,7 @@ def _json(url: str, body: dict | None = None) -> dict:
 
 
 def test_bare_mlflow_ui_in_runs_serves_runs_metrics_and_artifacts(smoke):
-    """README: ``cd runs && mlflow ui``. Only the port is chosen (and the job runner left off,
+    """README and docs/usage.md: ``cd runs && mlflow ui``. Only the port is chosen (and the job runner left off,
     which changes nothing about the store it opens: ./mlflow.db)."""
     assert smoke["proc"].returncode == 0, smoke["terminal"][-3000:]
     runs = smoke["home"] / "runs"
@@ -183,17 +183,18 @@ def test_reacher_human_render_mode_draws_without_a_display():
     assert env.unwrapped._window is None
 
 
-def _readme_block(title: str) -> str:
-    text = (REPO / "README.md").read_text()
+def _docs_block(page: str, title: str) -> str:
+    """The first ```python block of the section ``title`` of ``docs/<page>``."""
+    text = (REPO / "docs" / page).read_text()
     section = text.split(f"## {title}", 1)[1]
     return section.split("```python", 1)[1].split("```", 1)[0]
 
 
 @pytest.mark.skipif(importlib.util.find_spec("stable_baselines3") is None,
                     reason="stable-baselines3 not installed (pip install -e '.[bench]')")
-def test_readme_stable_baselines3_example_runs(tmp_path):
-    """The README's SB3 example, verbatim: a DQN with a CNN policy on the reacher."""
-    code = _readme_block("Using the envs elsewhere")
+def test_the_documented_stable_baselines3_example_runs(tmp_path):
+    """docs/tasks.md's SB3 example, verbatim: a DQN with a CNN policy on the reacher."""
+    code = _docs_block("tasks.md", "Using the envs elsewhere")
     assert "stable_baselines3" in code and "dpnlab/Reacher-v0" in code
     proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=cli_env(),
                           capture_output=True, text=True, timeout=900)
@@ -205,7 +206,7 @@ def test_readme_stable_baselines3_example_runs(tmp_path):
 @pytest.mark.skipif(importlib.util.find_spec("hydra_plugins.hydra_optuna_sweeper") is None,
                     reason="hydra-optuna-sweeper not installed")
 def test_optuna_sweep_of_three_smoke_trials_records_child_runs_and_a_best_eta(tmp_path):
-    """The issue's command ``dpnlab sweep hydra/sweeper=optuna experiment=tune_eta`` (the preset,
+    """The documented command ``dpnlab sweep hydra/sweeper=optuna experiment=tune_eta`` (the preset,
     storage and all) at the smoke budget, 3 trials."""
     budget = ["iterations=1", "learn.episodes=1", "learn.steps=5", "learn.memory=40", "learn.epochs=1",
               "learn.target_updates=1", "learn.batch_size=8", "task.experiment=smoke", "threads=1"]

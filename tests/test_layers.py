@@ -1,6 +1,6 @@
-"""The layering (issue 17): the import-linter contracts in pyproject.toml hold, no dpnlab module is
+"""The layering: the import-linter contracts in pyproject.toml hold, no dpnlab module is
 imported inside a function (the one late import is cli.py's dispatch, through importlib), and
-README's "Layout" lists the layers the contract declares."""
+docs/design.md lists the layers the contract declares."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import pytest
 import tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
+DESIGN = ROOT / "docs" / "design.md"   # the page that holds the layers block
 START, END = "<!-- layers: checked against pyproject.toml by tests/test_layers.py -->", "<!-- /layers -->"
 
 
@@ -57,9 +58,9 @@ def test_no_function_local_imports_of_dpnlab():
     assert not found, "imports of dpnlab inside functions:\n" + "\n".join(found)
 
 
-def readme_layers() -> list[tuple[str, str]]:
-    text = (ROOT / "README.md").read_text()
-    assert START in text and END in text, "README.md lost its layers block"
+def design_layers() -> list[tuple[str, str]]:
+    text = DESIGN.read_text()
+    assert START in text and END in text, "docs/design.md lost its layers block"
     block = text.split(START, 1)[1].split(END, 1)[0].strip().strip("`").strip()
     entries: list[tuple[str, str]] = []
     for line in block.splitlines():
@@ -73,17 +74,17 @@ def readme_layers() -> list[tuple[str, str]]:
     return entries
 
 
-def test_readme_layout_matches_the_contract():
+def test_design_page_lists_the_layers_of_the_contract():
     layers = [short(layer, "dpnlab.") for layer in contracts()["layers"]["layers"]]
-    listed = readme_layers()
+    listed = design_layers()
     assert [layer for layer, _ in listed] == layers, (
-        "README 'Layout' lists other layers than pyproject.toml's contract; it should read, highest first:\n"
+        "docs/design.md lists other layers than pyproject.toml's contract; it should read, highest first:\n"
         + "\n".join(layers))
     commands = [short(layer, "dpnlab.commands.") for layer in contracts()["commands"]["layers"]]
     described = dict(listed)["commands"]
     assert [part.strip() for part in described.split(">")] == commands, (
-        "README 'Layout': the commands line should read " + "  >  ".join(commands))
+        "docs/design.md: the commands line should read " + "  >  ".join(commands))
 
 
-if __name__ == "__main__":   # the layers as the README block lists them
+if __name__ == "__main__":   # the layers as docs/design.md's block lists them
     print("\n".join(short(layer, "dpnlab.") for layer in contracts()["layers"]["layers"]))
