@@ -3,8 +3,8 @@
 # DQN with and without prior-policy initialisation, supervised and random reference lines.
 #   dpnlab sweep experiment=fig11_tshirt
 # Table 3 as printed (U=30, 80 demonstrations + 120 samples); 5 seeds (paper: 3 runs), two
-# jobs at a time with one torch thread each. Measured: 34 min on 2 CPU cores (40 runs; 18:25-18:59
-# 2026-12-15 at db61dbd; the DDPN+demo and `_episode`+demo groups are the long jobs, 16-18 min).
+# jobs at a time with one torch thread each. Measured: 34 min on 2 CPU cores (40 runs, the
+# Sapphire-Rapids Xeon; the DDPN+demo and `_episode`+demo groups are the long jobs, 16-18 min).
 defaults:
   - override /task: tshirt
   - override /hydra/launcher: joblib

@@ -1,5 +1,5 @@
 # @package _global_
-# Paper Fig. 11 sized for a laptop (time on 2 CPU cores: see the README's Results).
+# Paper Fig. 11 sized for a laptop: 28 min measured on 2 CPU cores (40 runs, the Sapphire-Rapids Xeon).
 #   dpnlab sweep experiment=fig11_tshirt_cpu
 # Scaled down from `fig11_tshirt`: U = 10 (paper: 30); 5 seeds (paper: 3 runs). Kept: the
 # paper's 80 demonstrations + 120 samples (3 iterations of M=5, T=8). `line` pairs algo with

@@ -1,19 +1,18 @@
 # @package _global_
-# Paper Fig. 5 at Table 1 as printed, restricted to 5 DOF and init none (issue 16): DPN,
+# Paper Fig. 5 at Table 1 as printed, restricted to 5 DOF and init none: DPN,
 # Dueling DPN, DQN and Dueling DQN (per env step, Nature DQN), 2 seeds (paper: 5).
 #   dpnlab sweep experiment=fig5_u80_5dof
-# Wall time on 2 CPU cores, measured (2026-12-15, one job per algo and seed, two at a time, one
-# thread each): the DQNs 5-7 min per 2-seed group; DDPN iterations 1-3 96/300/500 s, then 550-780 s
-# per full iteration (12,000 gradient steps) without flush_denormal (slowing as Adam's moments
-# went denormal) and 272-292 s with it (default since 0dea62f): ≈ 75 min a DDPN seed with two
-# at once, DPN less; ≈ 2.5 h for the sweep on 2 cores. Measured again on 2026-12-17 on a slower
-# machine of this kind (Xeon @ 2.00 GHz, no AMX: ≈ 2.5x per step): DQN 7 min, Dueling DQN 9 min
-# (2-seed groups), DPN seed 0 124.5 min (flush from the start, a second run beside it), DPN
-# seed 1 diverged in iteration 12 after 96 min; a DDPN 2-seed group alone on the idle machine
-# (threads=2, the seeds side by side) 161 min (seed 0 diverged in iteration 13, seed 1 finished).
-# DPN seed 2 (2026-12-18, one thread, a DDPN run beside it) diverged in iteration 8 after 53 min.
-# On a third kind (AMD EPYC, Zen 3, AVX2; 2026-12-18), one thread each, side by side, little
-# else running: DPN seed 3 87.1 min, DDPN seed 2 110.6 min (both finished).
+# Wall time on 2 CPU cores, measured (machines as in docs/performance.md). On the Sapphire-Rapids
+# Xeon (one job per algo and seed, two at a time, one thread each): the DQNs 5-7 min per 2-seed
+# group; DDPN iterations 1-3 96/300/500 s, then 550-780 s per full iteration (12,000 gradient
+# steps) without flush_denormal (slowing as Adam's moments went denormal) and 272-292 s with it
+# (the default): ≈ 75 min a DDPN seed with two at once, DPN less; ≈ 2.5 h for the sweep. On the
+# Xeon @ 2.00 GHz (no AMX: ≈ 2.5x per step): DQN 7 min, Dueling DQN 9 min (2-seed groups), DPN
+# seed 0 124.5 min (a second run beside it), DPN seed 1 diverged in iteration 12 after 96 min;
+# a DDPN 2-seed group alone on the idle machine (threads=2, the seeds side by side) 161 min
+# (seed 0 diverged in iteration 13, seed 1 finished); DPN seed 2 (one thread, a DDPN run beside
+# it) diverged in iteration 8 after 53 min. On the AMD EPYC (Zen 3, AVX2), one thread each,
+# side by side, little else running: DPN seed 3 87.1 min, DDPN seed 2 110.6 min (both finished).
 defaults:
   - override /task: reacher
   - override /hydra/launcher: joblib
