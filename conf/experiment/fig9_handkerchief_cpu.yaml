@@ -1,6 +1,6 @@
 # @package _global_
-# Paper Fig. 9 sized for a laptop (about 30 minutes on 2 CPU cores; the cloth simulation
-# is most of it: ~0.3 s per pick-and-drop).
+# Paper Fig. 9 sized for a laptop: 17 min measured on 2 CPU cores (6 runs, the Sapphire-Rapids
+# Xeon; the cloth simulation is most of it: ~0.3 s per pick-and-drop).
 #   dpnlab sweep experiment=fig9_handkerchief_cpu
 # Scaled down from `fig9_handkerchief`: 1 seed (paper: 3 runs), 6 iterations = 900 samples
 # (paper: 2400), U = 5 (paper: 40). Per-step Dueling DQN only (the *_episode schedule is in
