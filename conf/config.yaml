@@ -18,8 +18,8 @@ iterations: 16        # I
 device: auto          # auto | cpu | cuda | cuda:N | mps
 threads: 2            # torch intra-op threads (use 1 per job when jobs run in parallel)
 flush_denormal: true  # denormal floats (< 1.2e-38) flushed to zero on the CPU: Adam's moments of dead units
-                      # decay into them and x86 is many times slower there (README Performance); false: IEEE as is
-resume: null          # a run dir or an MLflow run id (see README: reliability)
+                      # decay into them and x86 is many times slower there (docs/performance.md); false: IEEE as is
+resume: null          # a run dir or an MLflow run id (docs/usage.md, "Resume")
 note: null            # free text logged with the run (the *_cpu presets say what they scale down)
 
 learn:
@@ -39,7 +39,7 @@ learn:
   eval_episodes: 1    # greedy episodes per iteration for eval/avg_reward
   diverge_above: 1.0e6  # |loss|, |P|/|Q| or Bellman error above this (or NaN/inf) stops the run as diverged
   precision: fp32     # fp32 | bf16 | auto: bf16 autocast for the updates' network passes (fp32 weights and signals)
-  stack: auto         # auto | off | vmap | grouped: a group's updates in one stacked pass, or seed by seed (README)
+  stack: auto         # auto | off | vmap | grouped: a group's updates in one stacked pass, or seed by seed (docs/usage.md)
   parallel_seeds: auto  # auto | n: seeds updated at once, one torch thread each (CPU, seed by seed; auto = min(S, threads))
   grad_clip: 0.0      # >0: clip each gradient step's total norm to this (a stabiliser to test; 0 = off)
   drop_last: false    # true: no step on an epoch's short last minibatch (450 = 14·32 + 2)

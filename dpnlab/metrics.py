@@ -1,7 +1,7 @@
 """Per-iteration diagnostics: the Bellman error of Eq. 18, how far the policy moved (KL) and
 how random it still is (entropy), all over the transitions in local memory D.
 
-Two Bellman errors are logged (README, "Metrics"):
+Two Bellman errors are logged (docs/usage.md, "Tracking"):
 
 * ``bellman_error`` — per target update (:func:`backup_error`): V̂_t from the sub-problem's
   θ⁻, V̂_t+1 from θ at its end, averaged over the iteration's target updates. The fit error

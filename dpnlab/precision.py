@@ -1,6 +1,6 @@
 """``learn.precision`` (fp32, bf16 or auto), ``learn.stack`` and ``learn.parallel_seeds``: how the updates run.
 
-What was measured (DESIGN.md "Performance notes", issue 8; a Sapphire-Rapids-class Xeon with
+What was measured (docs/performance.md; a Sapphire-Rapids-class Xeon with
 AMX-BF16 and AVX512-BF16, 2 threads, idle, DPN net, one gradient step per 32 samples): batch
 32 fp32 29 ms vs bf16 autocast 26-29 ms (about even: the Nature CNN is overhead-bound there);
 batch 128 fp32 16.6 vs bf16 11.0 ms; batch 512 fp32 12.9 vs bf16 8.5 ms: bf16 ≈ 1.5× faster

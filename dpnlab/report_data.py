@@ -44,7 +44,7 @@ from scipy import stats
 BASE = ["task", "n_dof", "algo", "init", "eta"]
 GROUP = [*BASE, "variant"]                            # one summary row / one line per group
 TRAIN, EVAL, BELLMAN, DEMO = "train/avg_reward", "eval/avg_reward", "bellman_error", "demo/avg_reward"
-# the outcomes the paper reports (issue 15 item 4): a run may lack any of them (NaN, never an error)
+# the outcomes the paper reports: a run may lack any of them (NaN, never an error)
 OUTCOME_KEYS = ("final_reward", "success", "final_distance", "flipped", "fold_stage")
 TASK_OUTCOME = {"reacher": "final_distance", "handkerchief": "flipped", "tshirt": "fold_stage"}
 OUTCOME_METRICS = tuple(f"{side}/{k}" for k in OUTCOME_KEYS for side in ("train", "eval"))

@@ -279,7 +279,7 @@ def _level(ax, values: pd.Series, label: str) -> None:
 
 
 def draw_epochs(runs: pd.DataFrame, metrics: pd.DataFrame) -> Figure:
-    """``epochs.png``, the U scan (issue 16): the final train reward (top, Fig. 5's statistic) and
+    """``epochs.png``, the U scan: the final train reward (top, Fig. 5's statistic) and
     the mean Bellman error over iterations 1-15 (bottom, Fig. 7's) against U, the epochs per
     target update (log axis), one line per algorithm × init × η × the rest of the variant, mean
     and 95 % interval over finished seeds at each U. A line learning per env step (classic DQN:

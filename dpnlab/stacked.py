@@ -1,4 +1,4 @@
-"""S independent agents of one configuration trained together: stacked parameters (issue 8).
+"""S independent agents of one configuration trained together: stacked parameters.
 
 At batch 32 the Nature CNN is overhead-bound on a CPU (DESIGN.md, "Performance notes"): a
 single seed's minibatch leaves most of the machine idle. Seeds are independent, so their

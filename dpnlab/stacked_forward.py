@@ -1,4 +1,4 @@
-"""The forward pass of S stacked ImageNets at once: one seed dimension in front (issue 8).
+"""The forward pass of S stacked ImageNets at once: one seed dimension in front.
 
 Its own module because it is the one part of the stacked design that is about the *network*:
 :mod:`dpnlab.stacked` (the group's update: signals, losses, early stops, divergence) calls it,

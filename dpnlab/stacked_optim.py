@@ -1,4 +1,4 @@
-"""One optimiser for S seeds' stacked parameters, each seed stepping (or not) on its own (issue 8).
+"""One optimiser for S seeds' stacked parameters, each seed stepping (or not) on its own.
 
 Its own module because it knows nothing of agents or networks: tensors with a leading seed
 dimension in, the same tensors stepped out. :mod:`dpnlab.stacked` imports each seed's torch

@@ -2,8 +2,8 @@
 
 A stop (SIGINT/SIGTERM) must never be raised inside a store call: an exception thrown into
 sqlalchemy mid-write leaves its connection holding sqlite's lock (kept alive by the
-traceback), and every later write of the process then gets "database is locked" for minutes
-(issue 18). dpnlab.commands.guard holds a signal that lands inside :func:`store_call` and
+traceback), and every later write of the process then gets "database is locked" for minutes.
+dpnlab.commands.guard holds a signal that lands inside :func:`store_call` and
 delivers it through ``STORE["deliver"]`` when the outermost call has returned; once a stop is
 under way (``stop_by``) a busy store is retried until that deadline only.
 

@@ -14,7 +14,7 @@ The MDP
   every single move lowers the reward (doing nothing scores -0.317 per step, random play
   -0.42): a learner's best short-term bet is to stand still, and every learner here did.
   Along +y the tip starts 1.683 away and turning the base joint pays at once, which gives
-  the learning curves of the paper's Fig. 5 something to show (measured: README, Results).
+  the learning curves of the paper's Fig. 5 something to show (measured: docs/tasks.md).
 * ``Discrete(5 * n_dof)`` actions: action ``a`` moves joint ``a // 5`` by
   ``DELTAS[a % 5]`` radians; no other joint moves (see :func:`split_action`,
   :func:`action_index`).
@@ -58,7 +58,7 @@ TARGET: tuple[float, float] = (TARGET_X, TARGET_Y)
 #: 0.317 from +x), so neither start nor doing nothing counts. Measured from +y over T = 30
 #: (final distance): the one-step greedy policy ends at 0.091 (n_dof 5-15) and succeeds; the
 #: scripted expert, still folding, ends at 0.26-0.32 and a learned greedy DDPN episode
-#: (README's rollout strip, 5 DOF) at about 0.27, both short of it; random play ~1.3-1.7.
+#: (a committed rollout strip, 5 DOF) at about 0.27, both short of it; random play ~1.3-1.7.
 SUCCESS_DISTANCE: float = 0.1
 
 #: Height error beyond which the scripted expert turns the base back (world units).

@@ -1,4 +1,4 @@
-"""Parallel writers on ONE embedded sqlite store (issue 4, item 4).
+"""Parallel writers on ONE embedded sqlite store.
 
 Four processes open a *fresh* store at the same instant (with a fresh cache they race to build
 the schema template of dpnlab.tracking; with the cache off MLflow's schema creation and

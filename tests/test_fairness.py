@@ -1,4 +1,4 @@
-"""Fair baselines and the outcomes the paper reports (issue 15, items 1, 2, 4; issue 18, item 6).
+"""Fair baselines and the outcomes the paper reports.
 
 * per-step DQN copies θ⁻ once per iteration of samples (M·T) on every task, and a budget that
   would never copy it is refused before any work;

@@ -1,4 +1,4 @@
-"""Seeds trained together (``seeds=[...]``, dpnlab/group.py, issue 8): each seed of a group
+"""Seeds trained together (``seeds=[...]``, dpnlab/group.py): each seed of a group
 learns exactly what it learns alone, a diverged seed stops alone, and a 2-seed group's MLflow
 runs and checkpoints are complete and resume after ``kill -9``.
 

@@ -1,4 +1,4 @@
-"""The outcomes the paper reports, as the envs put them in ``info`` (issue 15, item 4).
+"""The outcomes the paper reports, as the envs put them in ``info``.
 
 Reacher ``distance``/``is_success`` at hand-set joint angles; handkerchief ``flipped`` on
 hand-made images (exact pixel counts); t-shirt ``fold_stage`` 0-3 on hand-made markers and

@@ -1,4 +1,4 @@
-"""Every committed preset starts (issue 18, item 1): each ``conf/experiment/*.yaml`` runs as
+"""Every committed preset starts: each ``conf/experiment/*.yaml`` runs as
 ``dpnlab sweep experiment=<preset>`` for one iteration at a tiny budget, under its own launcher
 (joblib where it names joblib) and with its own ``seeds``, its grid cut to one or two values.
 
@@ -28,7 +28,7 @@ TINY = ["iterations=1", "learn.episodes=1", "learn.steps=3", "learn.memory=8", "
         "learn.epochs=1", "learn.target_updates=1", "learn.demo_samples=4", "learn.init_updates=1",
         "learn.eval_episodes=1", "threads=1"]
 #: grid values to keep where the first ones are not the cheapest: a figure's `line` sweep keeps
-#: the two lines without a value function (random, supervised: the issue's failing command)
+#: the two lines without a value function (random, supervised: the lines a preset once failed to start)
 PICK = {"line": "random,supervised"}
 N_TRIALS = 2   # tune_eta (Optuna): trials instead of a grid
 

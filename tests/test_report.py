@@ -1,4 +1,4 @@
-"""``dpnlab report`` (issue 7 item 2) and the sweep as one MLflow unit (item 3).
+"""``dpnlab report`` and the sweep as one MLflow unit.
 
 The report tests fill a temporary sqlite store with synthetic runs whose metric values are
 known, so every number of ``summary.csv`` is checked against one computed by hand here; the
@@ -272,7 +272,7 @@ def test_report_by_splits_groups_and_lines_share_colour_by_algo():
     assert (lines["ddpn+demo (n=1)"].get_linestyle(), lines["ddpn (n=3)"].get_linestyle()) == ("-", "--")
 
 
-# ---------------------------------------------------------------------------------- issue 15 item 3
+# ---------------------------------------------------------------------------------- groups and variants
 def _frames(rows: list[dict], hist: dict[str, dict[str, list[tuple[int, float]]]]) -> tuple:
     """Hand-built (runs, metrics): ``hist[run_id][key] = [(step, value), ...]``."""
     base = {"task": "reacher", "n_dof": 5.0, "algo": "ddpn", "init": "none", "eta": 1.0, "state": "finished",
@@ -413,7 +413,7 @@ def test_bellman_iterations_numbered_by_iteration_not_by_count():
     assert summarize(runs, metrics).loc[0, "bellman_mean"] == pytest.approx(2.5)
 
 
-# ---------------------------------------------------------------------------------- issue 15 item 4
+# ---------------------------------------------------------------------------------- outcomes
 def test_outcome_metrics_summarised_and_drawn_where_logged_nan_where_not():
     two = lambda a, b: [(150, a), (300, b)]
     hist = {r: {"train/avg_reward": two(-1.0, end), "train/final_distance": two(0.4 + k / 10, d),
@@ -457,7 +457,7 @@ BAD = [
 
 
 def test_report_out_an_existing_file_is_one_line_exit_2(store, tmp_path, monkeypatch, capsys):
-    """Issue 18: report.out naming a file (not a folder) or a place no folder can be made."""
+    """report.out naming a file (not a folder) or a place no folder can be made."""
     monkeypatch.chdir(tmp_path)
     before = run_count(store["tmp"] / "mlflow.db")
     target = tmp_path / "taken"

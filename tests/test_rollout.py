@@ -1,4 +1,4 @@
-"""``dpnlab rollout`` and ``dpnlab gradcam`` (issue 7, items 4 and 5) on a smoke checkpoint.
+"""``dpnlab rollout`` and ``dpnlab gradcam`` (the paper's Figs. 4, 8, 10, 12) on a smoke checkpoint.
 
 One smoke run (seconds) is trained per module; both commands run once through the real console
 script, and what they wrote is checked against an independent replay of the episode in a fresh

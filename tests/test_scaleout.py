@@ -1,4 +1,4 @@
-"""Scale-out on existing engines (issue 4, items 4 and 5): parallel jobs on one sqlite store
+"""Scale-out on existing engines: parallel jobs on one sqlite store
 (joblib), Slurm through hydra-submitit-launcher (its local executor here, and a fake
 ``sbatch``/``srun`` for the Slurm executor itself), a shared MLflow tracking server.
 
@@ -56,7 +56,7 @@ def check_runs(client: MlflowClient, experiment: str, n: int, seeds: list[int]) 
     exp = client.get_experiment_by_name(experiment)
     assert exp is not None, f"no experiment {experiment!r}"
     runs = client.search_runs([exp.experiment_id], max_results=100)
-    parents = [r for r in runs if r.data.tags.get("dpnlab.kind") == "sweep"]   # a sweep's own run (issue 7)
+    parents = [r for r in runs if r.data.tags.get("dpnlab.kind") == "sweep"]   # a sweep's own run (its parent)
     runs = [r for r in runs if r not in parents]
     assert len(runs) == n, [r.info.run_name for r in runs]
     assert {r.data.tags.get("mlflow.parentRunId") for r in runs} == ({parents[0].info.run_id} if parents else {None})
@@ -107,7 +107,7 @@ def test_joblib_sweep_four_parallel_jobs_one_sqlite_store(tmp_path: Path):
 def test_submitit_local_sweep(tmp_path: Path):
     """`hydra/launcher=submitit_local`: submitit pickles the job and runs it in its own
     process; each job still writes summary.json and the sweep table lists both jobs.
-    `threads=${hydra:launcher.cpus_per_task}` (the README's advice) must resolve in the job."""
+    `threads=${hydra:launcher.cpus_per_task}` (docs/scale-out.md's advice) must resolve in the job."""
     t0 = time.monotonic()
     p = dpnlab(["sweep", "experiment=smoke", "seed=0,1", "hydra/launcher=submitit_local",
                 "hydra.launcher.timeout_min=10", "hydra.launcher.cpus_per_task=1",

@@ -1,4 +1,4 @@
-"""SeedEnvs: S envs stepped in lockstep, in-process or one spawned worker each (issue 8).
+"""SeedEnvs: S envs stepped in lockstep, in-process or one spawned worker each.
 
 Worker processes are spawned, so each pool costs an interpreter start per env; most pools use
 ``functools.partial(gym.make, ...)`` (the child imports gymnasium and the env package only), one

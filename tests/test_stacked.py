@@ -1,4 +1,4 @@
-"""Seeds trained together (dpnlab/stacked.py, issue 8): each seed must learn as it would alone.
+"""Seeds trained together (dpnlab/stacked.py): each seed must learn as it would alone.
 
 The reference is the single-seed path, :meth:`dpnlab.agents.dqn.Agent.update`: the same
 data, the same initial weights and generators, one UpdatePNetwork, the same parameters

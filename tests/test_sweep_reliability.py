@@ -1,4 +1,4 @@
-"""Sweeps that must not lose their own bookkeeping (issue 18, items 2 and 4 and the sweep's terminal).
+"""Sweeps that must not lose their own bookkeeping: the parent run, the job table, the sweep's terminal.
 
 * a sweep of seed groups keeps its parent run (``finish_parent`` looked for ``<job>/job.json``,
   a group writes ``<job>/seed<s>/job.json``, and so deleted the parent as "every job invalid");

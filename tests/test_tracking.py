@@ -1,4 +1,4 @@
-"""MLflow tracking of ``dpnlab train`` and ``dpnlab sweep`` (issue 2, items 3-5).
+"""MLflow tracking of ``dpnlab train`` and ``dpnlab sweep``: params, metrics, tags, artifacts.
 
 One working directory per module (so one ~15 s sqlite migration): its default store is
 ``<ws>/runs/mlflow.db``. Each command logs to its own MLflow experiment
@@ -37,7 +37,7 @@ def runs_of(client, experiment: str):
     exp = client.get_experiment_by_name(experiment)
     assert exp is not None, f"no experiment {experiment!r}"
     runs = client.search_runs([exp.experiment_id], max_results=100)
-    return [r for r in runs if r.data.tags.get("dpnlab.kind") != "sweep"]   # not a sweep's parent run (issue 7)
+    return [r for r in runs if r.data.tags.get("dpnlab.kind") != "sweep"]   # not a sweep's parent run
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ task:
   env_id: dpnlab/Reacher-v0
   experiment: reacher-${task.n_dof}dof
   n_dof: 5
-  zero_pose: "+y"   # direction of the stretched start pose (the paper leaves it open; README: Results)
+  zero_pose: "+y"   # direction of the stretched start pose (the paper leaves it open; docs/tasks.md)
   success_distance: 0.1  # info.is_success: tip within this L1 distance of the target (> 0); a tenth
                          # of the reach, 4 px; one-step greedy ends at 0.09 over T=30, the expert 0.26-0.32
 eta: 1.0            # η
