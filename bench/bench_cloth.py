@@ -14,7 +14,7 @@ Run: ``python bench/bench_cloth.py [--actions N] [--full]``. Random actions. Row
   resets, the environment side of one ``dpnlab train task=handkerchief`` run (no learning).
   Estimated from the mean ``env.step`` time unless ``--full`` runs all 2400 steps.
 
-Target (issue 3): <= 0.3 s per pick-and-drop; the paper's robot needed ~6 s per sample.
+Target: <= 0.3 s per pick-and-drop; the paper's robot needed ~6 s per sample.
 """
 
 from __future__ import annotations

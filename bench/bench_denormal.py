@@ -1,6 +1,6 @@
 """What denormal Adam moments cost a fused Adam step, with and without ``flush_denormal``.
 
-Issue 16's U=80 runs slowed from ≈ 575 to ≈ 780 s per iteration as the Adam moments of dead
+The Table-1 (U=80) runs slowed from ≈ 575 to ≈ 780 s per iteration as the Adam moments of dead
 units (zero gradient, decaying by β each step) went below 1.2e-38; ``flush_denormal`` (default
 true since 0dea62f) sets FTZ/DAZ. Here, side by side in one process, alternating round by round:
 a fused Adam step over the Dueling DPN net's parameters (3.3 M) whose gradients are zero (dead

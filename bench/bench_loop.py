@@ -18,7 +18,7 @@ first three: 150, 300, 450 transitions), in one process:
    progress display).
 
 Printed per iteration (the first pays the first-call warm-up and is shown, not used): ms per
-gradient step of each and the ratios 3/2 (issue 16's target: ≤ 1.1×) and 2/1. Figures 1 and 2
+gradient step of each and the ratios 3/2 (the target: ≤ 1.1×) and 2/1. Figures 1 and 2
 are measured before and after 3 and averaged, so a change of load shows as their spread.
 
 Run: ``python bench/bench_loop.py [--tasks reacher,handkerchief] [--iterations 4] [--epochs 4]

@@ -6,13 +6,13 @@ measured one after another in one bench run, each with ``threads=<--threads>``:
 
 - one seed (``seed=0``): its torch ops on ``threads`` threads;
 - S seeds, ``learn.parallel_seeds=1``: every update on ``threads`` threads, seed after seed
-  (what a group did before issue 16);
+  (what a group did before learn.parallel_seeds);
 - S seeds, ``learn.parallel_seeds=auto``: ``min(S, threads)`` seeds updated at once, one torch
   thread each (:class:`dpnlab.seed_threads.SeedThreads`).
 
 Printed: the wall time of the iterations (process wall minus start-up: from the first run's
 start to the last iteration's end in the store) and of the whole process, and their ratios to
-one seed. Issue 16's target on this 2-core machine: 4 seeds ≤ 2.5× one seed.
+one seed. The target on a 2-core machine: 4 seeds ≤ 2.5× one seed.
 
 Run: ``python bench/bench_seeds.py [--task reacher] [--seeds 4] [--iterations 4] [--epochs 4]
 [--threads 2] [--rounds 1] [--no-serial] [--out NAME]`` → runs/bench/seeds_<task>.json
@@ -88,7 +88,7 @@ def main() -> None:
               f"iterations ({s['ratio_process']:.2f}x its process)", flush=True)
     write(args.out or f"seeds_{args.task}{'_quick' if args.quick else ''}",
           {"machine": machine, "task": args.task, "iterations": args.iterations, "epochs": args.epochs,
-           "rows": rows, "summary": summary, "target": "S=4 <= 2.5x one seed (issue 16, 2 cores)"})
+           "rows": rows, "summary": summary, "target": "S=4 <= 2.5x one seed (2 cores)"})
 
 
 if __name__ == "__main__":

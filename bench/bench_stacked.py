@@ -1,6 +1,6 @@
 """Seeds trained together: samples/s of gradient work, stacked vs S sequential single-seed updates.
 
-Issue 8's claim is that at batch 32 the Nature CNN is overhead-bound on a CPU, so putting S
+The claim tested is that at batch 32 the Nature CNN is overhead-bound on a CPU, so putting S
 seeds' minibatches through one pass (dpnlab/stacked.py) gives more samples per second than S
 single-seed updates, and bf16 gains more at the larger effective batch. This measures it in
 one process, alternating the variants round by round (so a busy neighbour or a frequency

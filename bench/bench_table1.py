@@ -18,7 +18,7 @@ or ``seeds=[0..S-1]`` with ``learn.stack=<stack>``), for the first ``--iteration
 - start-up (process, store, envs) = process wall − the iterations' walls.
 
 total(S) = start-up + Σ_16 rest + S·(b·ΣG + c·ΣF) over the 16 iterations at the task's U.
-Reported per variant, with the ratio to S=1: issue 8's target is ≤ 2× for S=5 (Table-1 DDPN, 5-DOF reacher, 2 cores).
+Reported per variant, with the ratio to S=1: the target is ≤ 2× for S=5 (Table-1 DDPN, 5-DOF reacher, 2 cores).
 
 Run: ``python bench/bench_table1.py [--task reacher|handkerchief] [--sizes 1,5]
 [--stacks off,grouped] [--iterations 3] [--epochs 2,8] [--threads 2] [--check]``. The cloth
