@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from dpnlab import report_data
+from dpnlab import report_data, verdict_stats
 from dpnlab.claim_rules import label
 from dpnlab.report_figures import notes
 
@@ -36,8 +36,9 @@ REPORT_ARGS: dict[str, tuple[str, ...]] = {
 }
 
 #: the statistic a section's per-seed table shows: (title, the summary's columns prefix)
-STATS = {"final_train": ("final train reward", "final_train"), "train_auc": ("mean train reward (AUC)", "train_auc"),
-         "bellman": ("Bellman error, iterations 1–15", "bellman")}
+STATS = {"final_train": f"final train reward (mean of the last {report_data.FINAL_K} iterations)",
+         "train_auc": "train reward, area under the curve over samples / its span",
+         "bellman_fixed_norm": "Eq. 18 on the fixed evaluation set / mean |V|, iterations 1–15"}
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,7 @@ SECTIONS: tuple[Section, ...] = (
             ("fig6_larger_eta_faster", "fig6_large_eta_diverges"), image="eta.png", stat="train_auc"),
     Section("7", "Fig. 7: Bellman error", ("fig5_u80_5dof", "fig5_uscan", "fig7_bellman", "fig7_bellman_cpu"),
             ("fig7_lower_bellman", "fig7_lower_bellman_same_schedule", "u_fig7_lower_bellman"),
-            image="bellman.png", stat="bellman"),
+            image="bellman.png", stat="bellman_fixed_norm"),
     Section("9", "Fig. 9: flipping a handkerchief", ("fig9_handkerchief", "fig9_handkerchief_cpu"),
             ("fig9_ddpn_above_ddqn", "demo_speeds_learning")),
     Section("11", "Fig. 11: folding a t-shirt", ("fig11_tshirt", "fig11_tshirt_cpu"),
@@ -115,33 +116,27 @@ def budget(summary: pd.DataFrame) -> str:
             f"{_values(summary['samples'], lambda v: f'{v:.0f}')} samples")
 
 
-def _per_seed(g: pd.DataFrame, metrics: pd.DataFrame, stat: str, at) -> str:
-    """``s<seed> value`` for each finished seed, the state for the others (a diverged or killed
-    seed is named, never silently dropped); duplicates left out."""
-    ids = report_data.finished(g)["run_id"]
-    at = None if at is None or pd.isna(at) else float(at)
-    if stat == "bellman":
-        values = report_data.bellman_means(metrics, ids)
-    elif stat == "train_auc":
-        values = report_data.run_auc(metrics, report_data.TRAIN, ids, at)
-    else:
-        values = report_data.final_values(metrics, report_data.TRAIN, ids, at)
-    cells = []
-    for r in g[g["state"] != "duplicate"].sort_values(["seed", "run_id"], kind="stable").to_dict("records"):
-        seed = "s?" if pd.isna(r["seed"]) else f"s{int(r['seed'])}"
-        cells.append(f"{seed} {_num(values.get(r['run_id']))}" if r["state"] == "finished" else f"{seed} {r['state']}")
+def _per_seed(r: dict, stat: str) -> str:
+    """``s<seed> value`` for each ended seed, a diverged one marked † (scored by its last finite
+    value, as the claims score it: never silently dropped); the seeds still running or killed
+    are counted in the seeds column."""
+    ids, flags, values = (r.get(k) or () for k in ("seed_ids", "seed_diverged", f"{stat}_values"))
+    cells = [f"{'s?' if pd.isna(seed) else f's{int(seed)}'} {_num(v)}{'†' if bad else ''}"
+             for seed, bad, v in zip(ids, flags, values)]
     return ", ".join(cells) or "—"
 
 
 def seed_table(built: Rebuilt, stat: str) -> str:
-    """One row per line of the report: finished seeds of runs, per-seed values, mean [95 % CI]."""
+    """One row per line: seeds ended of runs, the claims' per-seed scores of ``stat``
+    (:func:`dpnlab.report_data.claim_summary`: the very numbers the verdicts are computed on),
+    their mean and the t interval of the mean."""
     runs = built.runs if "variant" in built.runs else built.runs.assign(variant="")
     keys = [k for k in report_data.GROUP if k in runs.columns]
-    summary = built.summary
-    title, col = STATS[stat]
+    summary = report_data.claim_summary(runs, built.metrics, keys)
+    title = STATS[stat]
     several = {k: summary[k].nunique(dropna=True) > 1 for k in ("n_dof", "eta") if k in summary}
     rows = []
-    for (_, g), s in zip(report_data.groups(runs, keys), summary.to_dict("records"), strict=True):
+    for s in summary.to_dict("records"):
         name = label(s)
         if several.get("eta") and "η=" not in name:
             name += f" η={s['eta']:g}"
@@ -151,10 +146,12 @@ def seed_table(built: Rebuilt, stat: str) -> str:
             name += f" [{s['variant']}]"
         counted = int(s["runs"]) - int(s["duplicate"])
         others = ", ".join(f"{int(s[k])} {k}" for k in report_data.STATES if k != "duplicate" and s[k])
-        seeds = f"{int(s['seeds'])} of {counted}" + (f" ({others})" if others else "")
-        ci = "" if pd.isna(s[f"{col}_ci_low"]) else f" [{_num(s[f'{col}_ci_low'])}, {_num(s[f'{col}_ci_high'])}]"
-        rows.append([name, seeds, _per_seed(g, built.metrics, stat, s["iterations"]), _num(s[f"{col}_mean"]) + ci])
-    return _table(["line", "seeds finished", f"{title}, per seed", "mean [95 % CI]"], rows)
+        seeds = f"{int(s['seeds'])} finished of {counted}" + (f" ({others})" if others else "")
+        vals = verdict_stats.finite(s.get(f"{stat}_values") or ())
+        lo, hi = verdict_stats.mean_interval(vals)
+        ci = "" if pd.isna(lo) else f" [{_num(lo)}, {_num(hi)}]"
+        rows.append([name, seeds, _per_seed(s, stat), (_num(vals.mean()) if len(vals) else "n/a") + ci])
+    return _table(["line", "seeds", f"{title}, per seed († diverged, scored)", "mean [95 % t interval]"], rows)
 
 
 def _lines(seeds: str) -> str:

@@ -57,7 +57,7 @@ def _archive(folder: Path, rows: list[tuple]) -> None:
                      "tags.diverged": "1" if state == "diverged" else ""})
         for k, step in enumerate(STEPS):
             metrics.append((rid, "train/avg_reward", step, final - 0.1 * (len(STEPS) - 1 - k), t0 + k))
-            metrics.append((rid, "bellman_error", step, 0.1 * (seed + 1), t0 + k))
+            metrics += [(rid, key, step, 0.1 * (seed + 1), t0 + k) for key in ("bellman_error", "bellman_error_fixed_norm")]
     folder.mkdir(parents=True)
     pd.DataFrame(runs).to_csv(folder / "runs.csv", index=False)
     table = pd.DataFrame(metrics, columns=["run_id", "key", "step", "value", "timestamp"])
@@ -107,17 +107,21 @@ def test_the_page_has_one_section_per_figure_with_per_seed_rows(built):
     assert "- rerun: `dpnlab sweep experiment=fig5_u80_5dof`; publish: `dpnlab report report.experiment=" \
            "fig5_u80_5dof report.out=docs/results/fig5_u80_5dof`, then `make results`" in fig5
     assert "- budget: I=2, U=5, 300 samples; runs: 5;" in fig5
-    assert "| ddpn | 2 of 3 (1 diverged) | s0 -0.500, s1 -0.300, s2 diverged | -0.400 [-0.500, -0.300] |" in fig5
-    assert "| dqn | 2 of 2 | s0 -0.800, s1 -0.600 | -0.700 [-0.800, -0.600] |" in fig5
+    # the claims' scores: the mean of the last 3 iterations (here both: final − 0.05), a diverged
+    # seed scored by its last value (†), the mean and its t interval (3 seeds: t = 4.303; 2: 12.706)
+    assert ("| ddpn | 2 finished of 3 (1 diverged) | s0 -0.550, s1 -0.350, s2 -9.050† | -3.317 [-15.653, +9.020] |"
+            in fig5)
+    assert "| dqn | 2 finished of 2 | s0 -0.850, s1 -0.650 | -0.750 [-2.021, +0.521] |" in fig5
     assert "![fig5_u80_5dof curves.png](fig5_u80_5dof/curves.png)" in fig5
     assert ("\nNot yet rebuilt (no archive): rerun with `dpnlab sweep experiment=fig5_uscan`, `dpnlab sweep "
             "experiment=fig5`, `dpnlab sweep experiment=fig5_cpu`, `dpnlab sweep experiment=fig5_cpu_15dof`, `dpnlab "
             "sweep experiment=fig5_cpu_25dof`.\n") in fig5
     fig7 = page.split("## Fig. 7")[1].split("## Fig. 9")[0]
-    assert "| ddpn | 2 of 3 (1 diverged) | s0 +0.100, s1 +0.200, s2 diverged | +0.150 [+0.100, +0.200] |" in fig7
+    # Fig. 7 reads Eq. 18 on the fixed evaluation set over mean |V| (the fixture logs it as 0.1·(seed + 1))
+    assert "| ddpn | 2 finished of 3 (1 diverged) | s0 +0.100, s1 +0.200, s2 +0.300† | +0.200 [-0.048, +0.448] |" in fig7
     assert "![fig5_u80_5dof bellman.png](fig5_u80_5dof/bellman.png)" in fig7
     fig9 = page.split("## Fig. 9")[1].split("## Fig. 11")[0]
-    assert "| ddpn+demo | 2 of 2 | s0 +0.150, s1 +0.250 | +0.200 [+0.150, +0.250] |" in fig9
+    assert "| ddpn+demo | 2 finished of 2 | s0 +0.100, s1 +0.200 | +0.150 [-0.485, +0.785] |" in fig9
     fig11 = page.split("## Fig. 11")[1].split("## ")[0]
     assert "### " not in fig11 and "rerun with `dpnlab sweep experiment=fig11_tshirt`" in fig11
     assert "- rebuilt from archives: `fig5_u80_5dof` (5 runs), `fig9_handkerchief` (4 runs)" in page
