@@ -57,7 +57,8 @@ def _archive(folder: Path, rows: list[tuple]) -> None:
                      "tags.diverged": "1" if state == "diverged" else ""})
         for k, step in enumerate(STEPS):
             metrics.append((rid, "train/avg_reward", step, final - 0.1 * (len(STEPS) - 1 - k), t0 + k))
-            metrics += [(rid, key, step, 0.1 * (seed + 1), t0 + k) for key in ("bellman_error", "bellman_error_fixed_norm")]
+            metrics += [(rid, key, step, 0.1 * (seed + 1), t0 + k)
+                        for key in ("bellman_error", "bellman_error_fixed_norm")]
     folder.mkdir(parents=True)
     pd.DataFrame(runs).to_csv(folder / "runs.csv", index=False)
     table = pd.DataFrame(metrics, columns=["run_id", "key", "step", "value", "timestamp"])
@@ -118,7 +119,8 @@ def test_the_page_has_one_section_per_figure_with_per_seed_rows(built):
             "sweep experiment=fig5_cpu_25dof`.\n") in fig5
     fig7 = page.split("## Fig. 7")[1].split("## Fig. 9")[0]
     # Fig. 7 reads Eq. 18 on the fixed evaluation set over mean |V| (the fixture logs it as 0.1·(seed + 1))
-    assert "| ddpn | 2 finished of 3 (1 diverged) | s0 +0.100, s1 +0.200, s2 +0.300† | +0.200 [-0.048, +0.448] |" in fig7
+    assert ("| ddpn | 2 finished of 3 (1 diverged) | s0 +0.100, s1 +0.200, s2 +0.300† | +0.200 [-0.048, +0.448] |"
+            in fig7)
     assert "![fig5_u80_5dof bellman.png](fig5_u80_5dof/bellman.png)" in fig7
     fig9 = page.split("## Fig. 9")[1].split("## Fig. 11")[0]
     assert "| ddpn+demo | 2 finished of 2 | s0 +0.100, s1 +0.200 | +0.150 [-0.485, +0.785] |" in fig9
