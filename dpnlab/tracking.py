@@ -9,6 +9,7 @@ would otherwise pick ``./mlruns`` depending on the working directory.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import random
@@ -173,7 +174,8 @@ def _client(uri: str) -> MlflowClient:
     try:
         return _retry(lambda: MlflowClient(tracking_uri=uri), "open store")
     except Exception as err:   # a DatabaseError, an out-of-date schema, a store MLflow cannot migrate
-        raise ConfigError(f"tracking.uri: cannot open the store {uri} ({_first_line(err)})") from None
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        raise ConfigError(f"tracking.uri: cannot open the store {uri} ({type(err).__name__}: {first})") from None
 
 
 def _forget_engine(uri: str) -> None:
@@ -186,11 +188,6 @@ def _forget_engine(uri: str) -> None:
             engine.dispose()
     except Exception as err:  # pragma: no cover  (an MLflow without the cache)
         log.debug("engine of %s not closed: %s", uri, err)
-
-
-def _first_line(err: BaseException) -> str:
-    text = str(err).strip().splitlines()
-    return f"{type(err).__name__}: {text[0]}" if text else type(err).__name__
 
 
 def _store_state(db: Path) -> str:
@@ -210,7 +207,7 @@ def _store_state(db: Path) -> str:
             con.close()
     except sqlite3.Error as err:
         raise ConfigError(f"tracking.uri: {db} is not an MLflow store ({err})") from None
-    expected = _mlflow_tables()
+    expected = _schema()[0]
     if expected and expected <= tables and "alembic_version" in tables:
         return "store"
     if tables and "alembic_version" not in tables and not tables & (expected or {"experiments", "runs"}):
@@ -218,22 +215,14 @@ def _store_state(db: Path) -> str:
     return "partial"
 
 
-def _mlflow_tables() -> set[str]:
-    """The tables of this MLflow's schema (its ORM's), as MLflow itself checks a store."""
+@functools.cache
+def _schema() -> tuple[frozenset[str], str | None]:
+    """This MLflow's tables (its ORM's: MLflow's own check of a store) and its migration head."""
     try:
-        from mlflow.store.db.utils import Base  # imports every ORM module: the table list is complete
-        return set(Base.metadata.tables)
-    except Exception:  # pragma: no cover  (an MLflow without it: MLflow's own check decides)
-        return set()
-
-
-def _schema_head() -> str | None:
-    """The alembic head revision of this MLflow's migrations (None where it cannot be read)."""
-    try:
-        from mlflow.store.db.utils import _get_latest_schema_revision
-        return _get_latest_schema_revision()
-    except Exception:  # pragma: no cover
-        return None
+        from mlflow.store.db.utils import Base, _get_latest_schema_revision  # imports every ORM module
+        return frozenset(Base.metadata.tables), _get_latest_schema_revision()
+    except Exception:  # pragma: no cover  (an MLflow without them: MLflow's own checks decide)
+        return frozenset(), None
 
 
 # ------------------------------------------------------------------ a fresh store in 0.1 s
@@ -303,8 +292,8 @@ def _is_schema(path: Path) -> bool:
             con.close()
     except sqlite3.Error:
         return False
-    head = _schema_head()
-    return len(heads) == 1 and (head is None or heads[0] == head) and _mlflow_tables() <= tables and empty
+    expected, head = _schema()
+    return len(heads) == 1 and (head is None or heads[0] == head) and expected <= tables and empty
 
 
 def _drop_template() -> None:

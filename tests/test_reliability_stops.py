@@ -255,7 +255,7 @@ def _fill_on_save(monkeypatch, at_iteration: int, error: Exception, free: int | 
         if isinstance(obj, dict) and obj.get("loop", {}).get("iteration") == at_iteration:
             Path(f).write_bytes(b"\0" * 4096)
             if free is not None:
-                monkeypatch.setattr(phases, "free_bytes", lambda path: free)
+                monkeypatch.setattr(phases, "free_bytes", lambda path: free, raising=False)
             raise error
         return real(obj, f, *args, **kwargs)
 
