@@ -21,6 +21,7 @@ touched; running it twice, or on a fresh clone, leaves ``git status`` clean. Fol
 from __future__ import annotations
 
 import io
+import re
 import shutil
 import subprocess
 import sys
@@ -34,7 +35,7 @@ from dpnlab.commands import claims as claims_cmd
 from dpnlab.config import ConfigError
 from dpnlab.report_data import summarize
 
-USAGE = "dpnlab results [root=docs/results] [readme=README.md | readme=none]"
+USAGE = "dpnlab results [root=docs/results] [readme=README.md | readme=none] [since=<git revision>]"
 CLAIMS = "claims"                          # root's folder of the claims (never a preset)
 CLAIMS_FILES = ("claims.csv", "claims.md")  # what of `dpnlab claims`' output is published
 PAGE = "README.md"
@@ -44,15 +45,17 @@ class Failed(Exception):
     """A command run inside the rebuild failed and said why: exit with its code, nothing more."""
 
 
-def parse_args(argv: list[str]) -> tuple[Path, Path | None]:
-    """(root, readme or None); a ConfigError naming the key for bad input."""
-    values = {"root": "docs/results", "readme": "README.md"}
+def parse_args(argv: list[str]) -> tuple[Path, Path | None, str | None]:
+    """(root, readme or None, since or None); a ConfigError naming the key for bad input."""
+    values = {"root": "docs/results", "readme": "README.md", "since": ""}
     for arg in argv:
         key, eq, value = arg.partition("=")
         if not eq or key not in values:
             raise ConfigError(f"results: unknown argument {arg!r} (usage: {USAGE})")
         if not value:
             raise ConfigError(f"{key}: empty")
+        if key == "since" and (value.startswith("-") or not re.fullmatch(r"[\w./~^-]+", value)):
+            raise ConfigError(f"since: {value!r} is not a git revision")
         values[key] = value
     root = Path(values["root"])
     if not root.is_dir():
@@ -60,7 +63,7 @@ def parse_args(argv: list[str]) -> tuple[Path, Path | None]:
     readme = None if values["readme"].lower() == "none" else Path(values["readme"])
     if readme is not None and not readme.is_file():
         raise ConfigError(f"readme: no file {readme} (readme=none leaves the README alone)")
-    return root, readme
+    return root, readme, values["since"] or None
 
 
 def folders(root: Path) -> tuple[list[Path], list[str]]:
@@ -71,7 +74,7 @@ def folders(root: Path) -> tuple[list[Path], list[str]]:
     return held, stale
 
 
-def old_claims(root: Path) -> bytes | None:
+def old_claims(root: Path, rev: str = "HEAD") -> bytes | None:
     """The claims table this rebuild replaces (its change-log's "old"): the committed one (git's
     HEAD) where ``root`` is in a checkout that has it, else the file about to be overwritten. Why
     the committed one: rebuilding twice before a commit then logs the same changes twice (the
@@ -82,9 +85,11 @@ def old_claims(root: Path) -> bytes | None:
                              timeout=10)
         if top.returncode == 0:
             rel = path.relative_to(Path(top.stdout.strip()).resolve()).as_posix()
-            shown = subprocess.run(["git", "show", f"HEAD:{rel}"], cwd=root, capture_output=True, timeout=10)
+            shown = subprocess.run(["git", "show", f"{rev}:{rel}"], cwd=root, capture_output=True, timeout=10)
             if shown.returncode == 0:
                 return shown.stdout
+            if rev != "HEAD":
+                raise ConfigError(f"since: no claims table at {rev}:{rel} ({shown.stderr.decode().strip()[:120]})")
     except (OSError, subprocess.SubprocessError, ValueError):
         pass
     return path.read_bytes() if path.is_file() else None
@@ -133,8 +138,10 @@ def _publish(stage: Path, root: Path) -> list[Path]:
     return changed
 
 
-def build(root: Path, readme: Path | None, tmp: Path) -> list[Path]:
-    """Everything into ``tmp/stage`` (the store in ``tmp``), then published; the files changed."""
+def build(root: Path, readme: Path | None, tmp: Path, since: str | None = None) -> list[Path]:
+    """Everything into ``tmp/stage`` (the store in ``tmp``), then published; the files changed.
+    ``since``: a git revision whose claims table the change-log compares with (default: the
+    committed one, HEAD; a rebuild that changes no row then keeps the last log)."""
     held, stale = folders(root)
     readme_text = readme.read_text() if readme is not None else None
     if readme is not None and readme_text is not None:
@@ -158,11 +165,14 @@ def build(root: Path, readme: Path | None, tmp: Path) -> list[Path]:
     for name in CLAIMS_FILES:
         shutil.copyfile(tmp / "claims" / name, stage / CLAIMS / name)
     new = pd.read_csv(stage / CLAIMS / "claims.csv", dtype=str, keep_default_na=False)
-    old = old_claims(root)
+    old = old_claims(root, since or "HEAD")
     old_page = (root / PAGE).read_text() if (root / PAGE).is_file() else None
     # no claim changed: the log of the last rebuild that changed one stays (a rerun changes no byte)
-    log = results_page.kept_changes(old_page) if old == (stage / CLAIMS / "claims.csv").read_bytes() else None
+    same = since is None and old == (stage / CLAIMS / "claims.csv").read_bytes()
+    log = results_page.kept_changes(old_page) if same else None
     log = log if log is not None else results_page.changes(_table(old), new)
+    if since is not None:
+        log = f"Against the claims table committed at `{since}`: " + log
     (stage / PAGE).write_text(results_page.page(built, new, log, stale))
     changed = _publish(stage, root)
     if readme is not None and readme_text is not None:
@@ -176,9 +186,9 @@ def build(root: Path, readme: Path | None, tmp: Path) -> list[Path]:
 
 def main(argv: list[str]) -> int:
     try:
-        root, readme = parse_args(argv)
+        root, readme, since = parse_args(argv)
         with tempfile.TemporaryDirectory(prefix="dpnlab-results-") as tmp:
-            changed = build(root, readme, Path(tmp))
+            changed = build(root, readme, Path(tmp), since)
     except ConfigError as err:
         print(f"dpnlab: error: {err}", file=sys.stderr)
         return 2
