@@ -170,7 +170,8 @@ class Run:
         check_divergence(metrics, cfg.learn.diverge_above)
         st.iteration += 1
         st.best_eval = max(st.best_eval, metrics["eval/avg_reward"])
-        st.history.append({"step": st.samples, **metrics})
+        # the per-target-update diagnostics too: a resume after a kill before the metric write logs both
+        st.history.append({"step": st.samples, **metrics, "updates": self.update_metrics()})
         return metrics
 
     def update_metrics(self) -> list[tuple[int, dict[str, float]]]:

@@ -385,11 +385,16 @@ class Tracker:
         self.run_id = run_id
         self._call(lambda: self.client.update_run(run_id, status="RUNNING"), "update_run")
 
-    def log_metrics(self, metrics: dict[str, float], step: int) -> None:
-        """All of an iteration's metrics in one request."""
+    def log_metrics(self, metrics: dict[str, float], step: int,
+                    series: list[tuple[int, dict[str, float]]] = ()) -> None:
+        """All of an iteration's metrics in one request, with ``series`` (its per-target-update
+        diagnostics: (step, metrics) each) in the same one: a kill leaves all of them or none."""
         ts = int(time.time() * 1000)
         batch = [Metric(k, float(v), ts, step) for k, v in metrics.items()]
-        self._call(lambda: self.client.log_batch(self.run_id, metrics=batch), "metrics")
+        batch += [Metric(k, float(v), ts, int(s)) for s, values in series for k, v in values.items()]
+        for i in range(0, len(batch), 1000):   # MLflow's limit per request (an iteration holds far fewer)
+            chunk = batch[i:i + 1000]
+            self._call(lambda chunk=chunk: self.client.log_batch(self.run_id, metrics=chunk), "metrics")
 
     def log_missing(self, history: list[dict]) -> int:
         """Log the checkpointed iterations whose metrics the store lacks (resume after a kill
@@ -398,7 +403,8 @@ class Tracker:
                                        "history")}
         missing = [h for h in history if h["step"] not in have]
         for h in missing:
-            self.log_metrics({k: v for k, v in h.items() if k != "step"}, step=h["step"])
+            self.log_metrics({k: v for k, v in h.items() if k not in ("step", "updates")}, step=h["step"],
+                             series=h.get("updates", ()))
         return len(missing)
 
     def set_tags(self, tags: dict[str, str]) -> None:

@@ -165,9 +165,8 @@ def run_phases(cfg: Config, members: Sequence[Member], group_tags: dict[str, str
                         m.phase("checkpoint")
                         save_checkpoint(m)
                         m.phase("metrics")
-                        m.tracker.log_metrics(out, step=m.run.state.samples)
-                        for index, values in m.run.update_metrics():   # per target update (dpnlab.diagnostics)
-                            m.tracker.log_metrics(values, step=index)
+                        # with the per-target-update diagnostics (dpnlab.diagnostics) in one request
+                        m.tracker.log_metrics(out, step=m.run.state.samples, series=m.run.update_metrics())
                     except Diverged as err:     # this seed alone: the others go on
                         err.iteration = err.iteration or m.run.state.iteration
                         group.drop(i)
