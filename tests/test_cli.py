@@ -1,6 +1,6 @@
 """The ``dpnlab`` command line: exit codes, error lines, and that bad input creates no MLflow run.
 
-Issue 2, item 6: an unknown algo/task/init name gets Hydra's message listing the options;
+An unknown algo/task/init name gets Hydra's message listing the options;
 impossible values (η ≤ 0, n_dof < 1, memory smaller than a minibatch, negative counts, a
 missing or corrupt demo file, a demo file of another task or action count) get one line
 naming the key or file, exit code 2, and no MLflow run is created.
@@ -213,7 +213,7 @@ def test_console_script_demo_of_other_action_count(tmp_path, demo_files):
     assert_input_error(proc, tmp_path, str(path), "15 actions")
 
 
-# ------------------------------------------------------------------------- issue 18: checked before Hydra starts
+# ------------------------------------------------------------------------- checked before Hydra starts
 @pytest.mark.parametrize("args, needles", [
     (["train", *SMOKE, "seeds=3"], ["seeds", "seeds=[0,1,2]", "seed=3"]),                     # was a TypeError
     (["sweep", *SMOKE, "learn.memory=4", "eta=1,2"], ["learn.memory", "learn.batch_size"]),   # every job invalid

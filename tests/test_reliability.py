@@ -1,4 +1,4 @@
-"""Issue 4: resume after kill -9, divergence, sweep fault isolation, and the bad-input table.
+"""Resume after kill -9, divergence, sweep fault isolation, and the bad-input table.
 
 Every case runs in its own temporary working directory (its own ``runs/`` store).
 """
@@ -34,7 +34,7 @@ def only_run(cwd: Path, experiment: str):
 
 
 def sweep_jobs(runs: list) -> list:
-    """The jobs' runs of a sweep, without the sweep's own parent run (issue 7)."""
+    """The jobs' runs of a sweep, without the sweep's own parent run."""
     return [r for r in runs if r.data.tags.get("dpnlab.kind") != "sweep"]
 
 
@@ -236,7 +236,7 @@ BAD_INPUT = [
     ([f"resume={C}", "task.n_dof=7"], ["task.n_dof", "5"]),
     ([f"resume={C}", "eta=3"], ["eta"]),
     (["resume=0123456789abcdef0123456789abcdef"], ["0123456789abcdef0123456789abcdef"]),
-    # issue 10: values that passed validation and then crashed (or made a FAILED run)
+    # values that passed validation and then crashed (or made a FAILED run)
     (["seed=-1"], ["seed", "2**32"]),
     (["seed=9223372036854775809"], ["seed"]),
     (["learn.memory=1000000000000"], ["learn.memory", "memory available"]),
@@ -248,14 +248,14 @@ BAD_INPUT = [
     ([f"tracking.artifacts={D}/demo.npz/art"], ["tracking.artifacts", "not a folder"]),
     (["seed=${oc.env:DPNLAB_TEST_UNSET_VAR}"], ["seed", "DPNLAB_TEST_UNSET_VAR"]),
     (["=1"], ["'=1'", "no key"]),
-    # issue 10: nothing silently ignored or mislabelled
+    # nothing silently ignored or mislabelled
     (["algo.name=x"], ["algo.name", "ddpn"]),
     (["algo=dqn", "algo.dueling=true"], ["algo.name", "dueling_dqn"]),
     (["algo=random", "algo.dueling=true"], ["algo.dueling", "no dueling variant"]),
     ([f"init.demo_file={D}/demo.npz"], ["init.demo_file", "init=demo"]),
     (["tracking.uri=sqlite:///:memory:"], ["tracking.uri", "memory"]),
     ([f"resume={C}", "experiment=quickstart"], ["experiment=quickstart", "contradicts"]),
-    # issue 10: messages that pointed the wrong way
+    # messages that pointed the wrong way
     (["init=demo", f"init.demo_file={D}"], ["is a directory"]),
     (["init=demo", f"init.demo_file={D}/my", "demo.npz"], ["quoted"]),    # the shell split an unquoted space
 ]

@@ -1,4 +1,4 @@
-"""Issue 18: stops that land inside a store write, a seed of a group ending alone, group dirs
+"""Stops that land inside a store write, a seed of a group ending alone, group dirs
 and group resume, exact resume after the replay wraps, signals in launcher workers.
 
 Each test runs in its own temporary working directory (its own ``runs/`` store).

@@ -278,7 +278,7 @@ def test_an_infinite_loss_threshold_is_refused(tmp_path, capsys):
 
 def test_a_resume_that_extends_the_budget_records_it_as_a_tag(tmp_path, capsys):
     """MLflow params are immutable: params.iterations stays the budget the run started with, the
-    tag dpnlab.iterations says the one it was last run to (README: reliability)."""
+    tag dpnlab.iterations says the one it was last run to (docs/reliability.md)."""
     done = _train(tmp_path)
     res = run_inproc(["train", f"resume={done.run_dir}", "iterations=2"], tmp_path, capsys)
     assert res.returncode == 0, res.stderr[-3000:]

@@ -1,4 +1,4 @@
-"""Issue 10: every way a run can end leaves it ended; what passes validation runs; concurrent
+"""Every way a run can end leaves it ended; what passes validation runs; concurrent
 use of one run or one store; nothing a person made is lost.
 
 Signals are sent to a real ``dpnlab train`` process in each phase (demo initialisation, an

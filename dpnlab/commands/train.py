@@ -119,7 +119,7 @@ def train_entry(dcfg: DictConfig) -> dict[str, Any] | None:
     each job's dir for its table)."""
     JobState.started = True
     # in a launcher's worker process (joblib/loky, submitit) dpnlab's entry point never ran: the
-    # job installs the handlers itself, so SIGTERM there also ends the run KILLED (issue 18)
+    # job installs the handlers itself, so SIGTERM there also ends the run KILLED
     worker = not handlers_installed()
     with signal_handlers():
         return _entry(dcfg, worker)
