@@ -20,6 +20,10 @@ threads: 2            # torch intra-op threads (use 1 per job when jobs run in p
 flush_denormal: true  # denormal floats (< 1.2e-38) flushed to zero on the CPU: Adam's moments of dead units
                       # decay into them and x86 is many times slower there (docs/performance.md); false: IEEE as is
 resume: null          # a run dir or an MLflow run id (docs/usage.md, "Resume")
+branch: null          # a checkpoint (file, run dir or MLflow run id): a NEW run from it with the command
+                      # line's learn.*/algo.loss/algo.operator/iterations changes (docs/runaway.md)
+keep_checkpoints: false  # true: also keep checkpoint-<i>.pt after each iteration i (branch= can start at any
+                         # iteration; a reacher checkpoint at E=450: DPN 33 MB, DDPN 59 MB; docs/runaway.md)
 note: null            # free text logged with the run (the *_cpu presets say what they scale down)
 
 learn:

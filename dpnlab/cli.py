@@ -29,7 +29,7 @@ from omegaconf.errors import InterpolationResolutionError, OmegaConfBaseExceptio
 # dispatch below, once the input has passed: a bad value fails fast (`dpnlab train eta=-1`
 # in about a second), before any of them loads. This is the one place dpnlab imports late.
 from dpnlab.commands.guard import deferred_signals, interrupted_line, signal_handlers
-from dpnlab.config import ConfigError, validate
+from dpnlab.config import ConfigError, check_branch_keys, validate
 
 USAGE = """usage: dpnlab <command> [hydra overrides...]
 
@@ -41,6 +41,7 @@ commands:
   claims   paper's claims     dpnlab claims [report.experiment=a,b] [report.out=DIR]   (claims.md + claims.csv)
   import   runs from files   dpnlab import docs/results/fig5_u80_5dof [tracking.uri=...]  (a report's runs.csv)
   results  rebuild results   dpnlab results [root=docs/results] [readme=README.md]   (make results)
+  branches branch table      dpnlab branches <source run id | run dir> [out=DIR]   (runs of train branch=<ckpt>)
   rollout  greedy episode     dpnlab rollout run=<run id | run dir>      (frame strip PNG + GIF)
   gradcam  Grad-CAM maps      dpnlab gradcam run=<run id | run dir>
   ui       MLflow UI          dpnlab ui [--port 5000] [--uri sqlite:///...]
@@ -53,7 +54,7 @@ options of the Hydra commands: --cfg job (print the config), --help (Hydra's hel
 # commands that take their own key=value arguments: "module:function(argv) -> exit code"
 PLAIN = {"report": "dpnlab.report:main", "rollout": "dpnlab.rollout:main", "gradcam": "dpnlab.rollout:gradcam_main",
          "claims": "dpnlab.commands.claims:main", "import": "dpnlab.commands.import_runs:main",
-         "results": "dpnlab.commands.results:main"}
+         "results": "dpnlab.commands.results:main", "branches": "dpnlab.commands.branches:main"}
 
 #: where ``dpnlab demo`` keeps its log (demo.log, .hydra/): named as a demo, not as a training run
 DEMO_DIR = "runs/hydra/${now:%Y-%m-%d}/${now:%H-%M-%S}-demo-${task.name}-${demo.mode}"
@@ -115,6 +116,12 @@ def preflight(overrides: list[str], multirun: bool = False) -> str | None:
         parsed = OverridesParser.create().parse_overrides(overrides)
     except HydraException as err:
         return _one_line(err) + _quote_hint(overrides)
+    keys = [o.get_key_element().lstrip("+~") for o in parsed]
+    if "branch" in keys:   # the rest is the checkpoint's: checked by the job (dpnlab.commands.branch)
+        try:
+            check_branch_keys(keys)
+        except ConfigError as err:
+            return str(err)
     fixed: list[str] = []
     hydra_keys: list[str] = []
     swept: list[tuple[str, list[str]]] = []

@@ -132,6 +132,8 @@ class Config:
     threads: int = 2
     flush_denormal: bool = True   # FTZ/DAZ on the CPU (dpnlab.precision.cpu_float_mode)
     resume: Optional[str] = None
+    branch: Optional[str] = None   # a checkpoint to start a new run from (dpnlab.commands.branch)
+    keep_checkpoints: bool = False   # keep checkpoint-<i>.pt beside checkpoint.pt after each iteration
     note: Optional[str] = None   # free text logged as a param: what a preset scales down (shown on report figures)
     learn: LearnConfig = field(default_factory=LearnConfig)
     algo: AlgoConfig = field(default_factory=AlgoConfig)
@@ -180,6 +182,9 @@ def validate(cfg: DictConfig | dict) -> Config:
     _check(c.resume is None or bool(str(c.resume).strip()), "resume",
            "must name a run (its dir, its checkpoint or its MLflow run id), not be empty (an unset shell variable?)",
            c.resume)
+    _check(c.branch is None or bool(str(c.branch).strip()), "branch",
+           "must name a checkpoint (a file, a run dir or an MLflow run id), not be empty (an unset shell variable?)",
+           c.branch)
     _check(c.threads >= 1, "threads", "must be >= 1", c.threads)
     for key in ("episodes", "steps", "memory", "target_updates", "epochs", "batch_size", "eval_episodes"):
         _check(getattr(L, key) >= 1, f"learn.{key}", "must be >= 1", getattr(L, key))
@@ -334,6 +339,24 @@ def gl_error(err: BaseException, task: str) -> ConfigError | None:
     reason = str(err).split("; install", 1)[0].strip().splitlines()[0]
     return ConfigError(f"MUJOCO_GL: {os.environ.get('MUJOCO_GL', '')!r} cannot render task={task} here ({reason}); "
                        "use MUJOCO_GL=egl or osmesa, or leave it unset for dpnlab to choose")
+
+
+#: what a branch (``branch=``, dpnlab.commands.branch) keeps from its checkpoint whatever the command line says
+_SHAPE = "it shapes the checkpoint's memory D, its minibatches or its iterations"
+BRANCH_FIXED = {"learn.memory": _SHAPE, "learn.batch_size": _SHAPE, "learn.steps": _SHAPE, "learn.episodes": _SHAPE,
+                "learn.optimizer": "the checkpoint's optimiser state is its optimiser's (change learn.lr instead)",
+                "eta": "η is what P means (π ∝ exp(η·P))",
+                "seeds": "a branch is one run, from one seed's checkpoint",
+                "resume": "resume continues a run, branch starts a new one from a checkpoint: give one of them",
+                **{g: "the config is the checkpoint's: give the keys to change one by one"
+                   for g in ("algo", "task", "init", "line", "experiment", "ablation")}}
+
+
+def check_branch_keys(keys: Sequence[str]) -> None:
+    """With ``branch=`` among the command line's ``keys``: one of :data:`BRANCH_FIXED` is an error."""
+    for key in keys:
+        if key in BRANCH_FIXED:
+            raise ConfigError(f"{key}: cannot be given with branch=: {BRANCH_FIXED[key]}")
 
 
 def key_values(argv: Sequence[str], known: Sequence[str], command: str,

@@ -12,6 +12,7 @@ import copy
 import logging
 import math
 import os
+import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -207,7 +208,9 @@ class Run:
                 "torch_rng": torch.get_rng_state()}
 
     def save_checkpoint(self, path: Path, run_id: str | None) -> Path:
-        """Atomic: written to a temp file in the same folder, then renamed over the old one."""
+        """Atomic: written to a temp file in the same folder, then renamed over the old one.
+        With ``keep_checkpoints`` the file of a completed iteration i is also kept as
+        ``checkpoint-<i>.pt`` (:func:`keep_copy`), for ``branch=`` to start from any iteration."""
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".pt.tmp")
         os.fchmod(fd, demos.file_mode())   # the user's umask, not mkstemp's 0600: runs are shared
@@ -218,6 +221,8 @@ class Run:
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
+        if self.cfg.keep_checkpoints and self.state.iteration > 0:
+            keep_copy(path, self.state.iteration)
         return path
 
     def load_checkpoint(self, state: dict) -> None:
@@ -226,6 +231,34 @@ class Run:
         self.state = LoopState(**state["loop"])
         self.init_loss = state["init_loss"]
         torch.set_rng_state(state["torch_rng"])
+
+
+def kept_name(iteration: int) -> str:
+    """The kept checkpoint of a completed iteration (``keep_checkpoints``)."""
+    return f"checkpoint-{iteration}.pt"
+
+
+def keep_copy(path: Path, iteration: int) -> Path:
+    """``checkpoint-<iteration>.pt`` beside ``path``, the same bytes, whole or not at all.
+
+    A hard link costs no copy: the next checkpoint is written to a new file renamed over
+    ``path``, so the link keeps this iteration's inode. Made under a temp name and renamed
+    (a re-made iteration after a resume replaces its file); where links are not supported,
+    a copy under the temp name. A copy the disk ran out under raises as the checkpoint's
+    write does (:func:`dpnlab.commands.phases.save_checkpoint`)."""
+    kept = path.with_name(kept_name(iteration))
+    tmp = path.with_name(f"tmpkeep{iteration}.pt.tmp")   # a kill's leftover: removed as the run starts
+    tmp.unlink(missing_ok=True)
+    try:
+        try:
+            os.link(path, tmp)
+        except OSError:   # a file system without hard links
+            shutil.copyfile(path, tmp)
+        os.replace(tmp, kept)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return kept
 
 
 def _own(state):

@@ -128,7 +128,7 @@ def _sweep_parent(value: str) -> str | None:
 
 
 def select(client, opts: Options) -> list:
-    """The runs of the selection (learning runs only: sweep parents and reports left out)."""
+    """The runs of the selection (learning runs only: sweep parents, reports and branches left out)."""
     from mlflow.exceptions import MlflowException
     cfg = opts.report
     if cfg.experiment:
@@ -155,7 +155,7 @@ def select(client, opts: Options) -> list:
             runs = _search(client, ids, user)
     except MlflowException as err:
         raise ConfigError(f"report.filter: {str(err.message).splitlines()[0]}") from None
-    runs = [r for r in runs if r.data.tags.get("dpnlab.kind") not in ("sweep", "report")]
+    runs = [r for r in runs if r.data.tags.get("dpnlab.kind") not in ("sweep", "report", "branch")]
     if cfg.sweep:
         dirs = {r.data.tags.get("sweep_dir") for r in runs if r.data.tags.get("sweep_dir")}
         if len(dirs) > 1:   # sweep ids are times of day: another day's sweep can share one

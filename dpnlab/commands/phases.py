@@ -233,8 +233,11 @@ def _diverged(m: Member, err: Exception, cfg: Config) -> None:
 
 def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
     """A new MLflow run of ``cfg`` (the member's: params, tags, job.json, the iteration-0
-    checkpoint), or the resumed one. Temp files a kill left in the dir are removed first."""
+    checkpoint), or the resumed one. Temp files a kill left in the dir are removed first. A
+    branch (``branch_tags`` in the state: :mod:`dpnlab.commands.branch`) loads its checkpoint
+    and is then a new run, tagged with its source."""
     run, tracker, state = m.run, m.tracker, m.resume_state
+    branch = (state or {}).get("branch_tags")
     for stale in m.out_dir.glob("tmp*.pt.tmp"):   # a checkpoint write cut by kill -9 (the dir is locked: ours)
         stale.unlink(missing_ok=True)
     if state is not None and not state.get("start"):
@@ -245,15 +248,18 @@ def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
             raise ConfigError(f"checkpoint {state['path']}: its network or memory does not match its config "
                               f"({str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__})"
                               ) from None
-        tracker.attach(state["run_id"])
-        tracker.log_missing(run.state.history)
-        tracker.set_tags({BUDGET_TAG: str(cfg.iterations)})   # MLflow params are immutable: the budget now
-        return
+        if branch:
+            state = None       # from here on a new run, at the checkpoint's counters
+        else:
+            tracker.attach(state["run_id"])
+            tracker.log_missing(run.state.history)
+            tracker.set_tags({BUDGET_TAG: str(cfg.iterations)})   # MLflow params are immutable: the budget now
+            return
     c = cfg
-    name = f"{c.algo.name}-eta{c.eta:g}-s{c.seed}"
+    name = f"{c.algo.name}-eta{c.eta:g}-s{c.seed}" + (f"-branch{run.state.iteration}" if branch else "")
     tags = {"mlflow.source.git.commit": git_commit(), "git_commit": git_commit(), "algo": c.algo.name,
             "task": c.task.name, "init": c.init.name, "status": "running", BUDGET_TAG: str(c.iterations),
-            "out_dir": str(m.out_dir.resolve()), **hydra_tags(), **group_tags}
+            "out_dir": str(m.out_dir.resolve()), **hydra_tags(), **group_tags, **(branch or {})}
     need_space(m.out_dir / CHECKPOINT, checkpoint_bytes(run))   # before the run exists: nothing to end
     # From its making to its first checkpoint a run has nothing to resume from: a stop waits for the
     # checkpoint; job.json (the config, then the run id) lets a resume after kill -9 start it again.

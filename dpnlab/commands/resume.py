@@ -18,7 +18,8 @@ from dpnlab.preflight import probe_server
 from dpnlab.tracking import default_uri
 
 # may change on resume; the rest is the checkpoint's
-RESUMABLE = {"resume", "iterations", "device", "threads", "flush_denormal", "learn.stack", "learn.parallel_seeds"}
+RESUMABLE = {"resume", "iterations", "device", "threads", "flush_denormal", "learn.stack", "learn.parallel_seeds",
+             "keep_checkpoints"}
 
 
 def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tuple[Config, dict]:
@@ -42,7 +43,8 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
                               f"{key}={old_flat.get(flat_key)} ({state['path']})")
     if any(item.split("=", 1)[0] == "experiment" for item in explicit):
         preset = [item for item in explicit if item.split("=", 1)[0] == "experiment"][-1]   # the last one wins
-        free = RESUMABLE | {"demo", "report", "note", "seeds"} | ({"seed"} if group else set())   # not computed
+        # not computed (and a resumed branch keeps its branch=)
+        free = RESUMABLE | {"demo", "report", "note", "seeds", "branch"} | ({"seed"} if group else set())
         for key, value in now_flat.items():
             if key.split(".")[0] in free or key in free or key in ("tracking.uri", "tracking.artifacts"):
                 continue

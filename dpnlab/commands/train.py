@@ -2,9 +2,10 @@
 MLflow, resumable.
 
 :func:`train_entry` is the Hydra job function; :func:`_job` resolves ``resume=``
-(:mod:`dpnlab.commands.resume`), checks this machine (:mod:`dpnlab.preflight`) and trains: one
-run (:func:`train`) or a group (:func:`dpnlab.commands.group_job.train_group`), both through the
-one train path :func:`dpnlab.commands.phases.train_members`.
+(:mod:`dpnlab.commands.resume`) or ``branch=`` (:mod:`dpnlab.commands.branch`), checks this
+machine (:mod:`dpnlab.preflight`) and trains: one run (:func:`train`) or a group
+(:func:`dpnlab.commands.group_job.train_group`), both through the one train path
+:func:`dpnlab.commands.phases.train_members`.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from dpnlab import console
+from dpnlab.commands.branch import resolve_branch
 from dpnlab.commands.common import SUMMARY, JobState, explicit_overrides, fail, hydra_tags, output_dir
 from dpnlab.commands.group_job import group_result, group_summary, resolve_group_resume, train_group
 from dpnlab.commands.guard import (
@@ -41,21 +43,24 @@ log = logging.getLogger("dpnlab")
 
 
 # ---------------------------------------------------------------------------------- train
-def train(cfg: Config, out_dir: Path | None = None, resume_state: dict | None = None) -> dict[str, Any]:
+def train(cfg: Config, out_dir: Path | None = None, resume_state: dict | None = None,
+          branch_state: dict | None = None) -> dict[str, Any]:
     """One run of Algorithm 1 (or 2 with init=demo), tracked in MLflow. Returns the summary.
 
     With ``resume_state`` (a checkpoint from :func:`dpnlab.loop.read_checkpoint`) the run
     continues where the checkpoint left it, in the same MLflow run and the same output dir:
     params are not logged again, and metrics of iterations the store missed (a kill between
     the checkpoint and the metric write) are logged from the checkpoint's history.
-    The output dir is locked (:func:`run_dir_lock`) while the run is alive.
+    With ``branch_state`` (:func:`dpnlab.commands.branch.resolve_branch`) a new run in its own
+    dir starts from that checkpoint's state. The output dir is locked (:func:`run_dir_lock`)
+    while the run is alive.
     """
     if resume_state is not None:
         out_dir = Path(resume_state["path"]).parent
     out_dir = out_dir or output_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
     with run_dir_lock(out_dir):
-        (member,) = train_members(cfg, [(cfg, out_dir, resume_state)])
+        (member,) = train_members(cfg, [(cfg, out_dir, resume_state if branch_state is None else branch_state)])
         if member.diverged is not None:   # a single run's divergence is the job's (exit code 3)
             raise member.diverged
         return write_summary(member)
@@ -70,15 +75,17 @@ def _mlflow_status(cfg: Config, run_id: str) -> str | None:
 
 
 def _job(cfg: Config, multirun: bool) -> dict[str, Any]:
-    """Resolve ``resume=``, check the environment, train: one run, or a group of seeds."""
+    """Resolve ``resume=`` or ``branch=``, check the environment, train: one run, or a group of seeds."""
     explicit = explicit_overrides()
     keys = {item.lstrip("+~").split("=", 1)[0] for item in explicit}
     if cfg.seeds and not cfg.resume and "seed" in keys:
         raise ConfigError(f"seed={cfg.seed} and seeds={list(cfg.seeds)} both given: seeds trains those seeds and "
                           "seed would be dropped; drop seed (or put it in seeds)")
-    state, states = None, None
-    resumed_group = resolve_group_resume(cfg, explicit) if cfg.resume else None
-    if resumed_group is not None:
+    state, states, branch = None, None, None
+    resumed_group = resolve_group_resume(cfg, explicit) if cfg.resume and not cfg.branch else None
+    if cfg.branch:
+        cfg, branch = resolve_branch(cfg, explicit)
+    elif resumed_group is not None:
         cfg, states = resumed_group
     elif cfg.resume:
         cfg, state = resolve_resume(cfg, explicit)
@@ -105,6 +112,8 @@ def _job(cfg: Config, multirun: bool) -> dict[str, Any]:
             print(f"run {state['run_id']} already finished ({done}/{cfg.iterations} iterations): nothing to do")
             discard_own_dir(multirun)
             return {"status": "finished", "run_id": state["run_id"]}
+    if branch is not None:
+        return train(cfg, branch_state=branch)
     summary = train(cfg, resume_state=state)
     if state is not None:
         discard_own_dir(multirun)   # the resumed run wrote to its own dir, not to this invocation's
