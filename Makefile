@@ -59,8 +59,11 @@ bench: $(STAMP)
 
 # Every published result (docs/results/: reports, claims, the results page; README's block)
 # rebuilt from the archives committed there, in an empty temporary store (dpnlab results).
+# The page's change-log lists the verdict rows changed since RESULTS_SINCE (the last claims table
+# written by hand); RESULTS_SINCE= (empty) compares with the committed one (HEAD) instead.
+RESULTS_SINCE ?= bcd4d25
 results: $(STAMP)
-	$(BIN)/dpnlab results $(ARGS)
+	$(BIN)/dpnlab results $(if $(RESULTS_SINCE),since=$(RESULTS_SINCE)) $(ARGS)
 
 ui: $(STAMP)
 	$(BIN)/dpnlab ui
