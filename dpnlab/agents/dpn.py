@@ -43,7 +43,7 @@ class Agent(dqn.Agent):
     def measured_outputs(self, obs: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Dueling DPN: P from the V and A streams of the same pass, and their diagnostics
         (max η·A, Eq. 17's penalty: :func:`dpnlab.diagnostics.dueling_streams`)."""
-        if self.net.head != "dueling_p":
+        if getattr(self.net, "head", None) != "dueling_p":   # a test's table net has no head
             return super().measured_outputs(obs)
         outs, advs = [], []
         for chunk in obs.split(dqn.SIGNAL_CHUNK):
