@@ -51,6 +51,7 @@ OUTCOME_METRICS = tuple(f"{side}/{k}" for k in OUTCOME_KEYS for side in ("train"
 # Eq. 18 on the task's fixed evaluation set (dpnlab.eval_set): the same transitions for every learner
 BELLMAN_FIXED, BELLMAN_FIXED_NORM = "bellman_error_fixed", "bellman_error_fixed_norm"
 # per target update (dpnlab.diagnostics), drawn by the report's updates.png
+PER_UPDATE = "update/"   # dpnlab.diagnostics.PREFIX: steps are target update indices
 UPDATE_KEYS = ("update/out_min", "update/out_max", "update/loss_last", "update/bellman_error_fixed_norm")
 METRIC_KEYS = (TRAIN, EVAL, BELLMAN, BELLMAN_FIXED, BELLMAN_FIXED_NORM, DEMO, *OUTCOME_METRICS,
                *UPDATE_KEYS)   # what dpnlab.report loads
@@ -89,14 +90,18 @@ def finished(runs: pd.DataFrame) -> pd.DataFrame:
 def with_iterations(metrics: pd.DataFrame) -> pd.DataFrame:
     """``metrics`` with an ``iteration`` column (1, 2, ...): the rank of the step among the
     positive steps at which the run logged any per-iteration metric (``demo/`` and ``init/``
-    values at step 0 have none: NaN)."""
+    values at step 0 have none: NaN; nor do the per-target-update ``update/`` series, whose
+    step is the target update's index, not samples)."""
     if "iteration" in metrics.columns:
         return metrics
     m = metrics.copy()
-    per_iter = (m["step"] > 0) & ~m["key"].astype(str).str.startswith(("demo/", "init/"))
+    per_target_update = m["key"].astype(str).str.startswith(PER_UPDATE)
+    per_iter = (m["step"] > 0) & ~m["key"].astype(str).str.startswith(("demo/", "init/")) & ~per_target_update
     grid = m.loc[per_iter, ["run_id", "step"]].drop_duplicates()
     grid["iteration"] = grid.groupby("run_id")["step"].rank(method="dense").astype(int)
-    return m.merge(grid, on=["run_id", "step"], how="left")
+    out = m.merge(grid, on=["run_id", "step"], how="left")
+    out.loc[per_target_update.to_numpy(), "iteration"] = np.nan
+    return out
 
 
 def history(metrics: pd.DataFrame, key: str, run_ids) -> pd.DataFrame:

@@ -52,12 +52,14 @@ class Section:
 
 
 SECTIONS: tuple[Section, ...] = (
-    Section("5", "Fig. 5: reacher, DPN/DDPN against DQN/DDQN", ("fig5_u80_5dof", "fig5_uscan", "fig5", "fig5_cpu",
+    Section("5", "Fig. 5: reacher, DPN/DDPN against DQN/DDQN", ("fig5_u80_5dof", "fig5_u80_iteration",
+            "fig5_u80_control", "fig5_uscan", "fig5", "fig5_cpu",
             "fig5_cpu_15dof", "fig5_cpu_25dof"), ("fig5_dpn_above_dqn", "fig5_more_dof", "fig5_ddpn_ge_dpn",
             "u_dpn_above_dqn", "u_ddpn_ge_dpn", "demo_speeds_learning")),
     Section("6", "Fig. 6: the learning rate η", ("fig6_eta", "fig6_eta_cpu"),
             ("fig6_larger_eta_faster", "fig6_large_eta_diverges"), image="eta.png", stat="train_auc"),
-    Section("7", "Fig. 7: Bellman error", ("fig5_u80_5dof", "fig5_uscan", "fig7_bellman", "fig7_bellman_cpu"),
+    Section("7", "Fig. 7: Bellman error", ("fig5_u80_5dof", "fig5_u80_iteration", "fig5_u80_control", "fig5_uscan",
+                                           "fig7_bellman", "fig7_bellman_cpu"),
             ("fig7_lower_bellman", "fig7_lower_bellman_same_schedule", "u_fig7_lower_bellman"),
             image="bellman.png", stat="bellman_fixed_norm"),
     Section("9", "Fig. 9: flipping a handkerchief", ("fig9_handkerchief", "fig9_handkerchief_cpu"),

@@ -148,3 +148,18 @@ def test_the_report_draws_each_seed_per_target_update():
     assert [list(line.get_ydata()) for line in size] == [[2.0, 3.0], [5.0, 400.0]]
     assert [line.get_linestyle() for line in size] == ["-", ":"]          # the diverged seed dotted
     assert list(fig.axes[1].get_lines()[0].get_ydata()) == pytest.approx([0.1, 0.2])
+
+
+def test_iterations_are_counted_on_samples_never_on_target_update_indices():
+    """update/ series are logged at the target update's index (1, 2, ...): they must not become
+    iterations of their own, or a run of 8 iterations with 80 target updates reads as 88."""
+    import pandas as pd
+
+    from dpnlab.report_data import common_last, history, with_iterations
+    rows = [("a", "train/avg_reward", s, -1.0) for s in (150, 300)]
+    rows += [("a", "update/out_max", i, float(i)) for i in range(1, 21)]
+    rows += [("a", "bellman_error_fixed_norm", s, 0.5) for s in (150, 300)]
+    m = with_iterations(pd.DataFrame(rows, columns=["run_id", "key", "step", "value"]))
+    assert common_last(history(m, "train/avg_reward", ["a"])) == 2
+    assert history(m, "bellman_error_fixed_norm", ["a"])["iteration"].tolist() == [1, 2]
+    assert m.loc[m["key"] == "update/out_max", "iteration"].isna().all()
