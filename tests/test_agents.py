@@ -378,6 +378,12 @@ def test_update_reuses_its_passes_over_D_with_the_same_numbers(algo, reused_pass
         calls["n"] += 1
         return outputs(self, obs, net)
     monkeypatch.setattr(dqn.Agent, "outputs", counted)
+    measured = dpn.Agent.measured_outputs
+
+    def counted_streams(self, obs):   # DDPN's end-of-sub-problem pass goes through its streams
+        calls["n"] += self.net.head == "dueling_p"
+        return measured(self, obs)
+    monkeypatch.setattr(dpn.Agent, "measured_outputs", counted_streams)
     loss_reused = reused.update(mem, 2)
     assert calls["n"] == reused_passes
     signal = A.teaching_signal
