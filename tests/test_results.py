@@ -114,7 +114,8 @@ def test_the_page_has_one_section_per_figure_with_per_seed_rows(built):
             in fig5)
     assert "| dqn | 2 finished of 2 | s0 -0.850, s1 -0.650 | -0.750 [-2.021, +0.521] |" in fig5
     assert "![fig5_u80_5dof curves.png](fig5_u80_5dof/curves.png)" in fig5
-    assert ("\nNot yet rebuilt (no archive): rerun with `dpnlab sweep experiment=fig5_uscan`, `dpnlab sweep "
+    assert ("\nNot yet rebuilt (no archive): rerun with `dpnlab sweep experiment=fig5_u80_iteration`, "
+            "`dpnlab sweep experiment=fig5_u80_control`, `dpnlab sweep experiment=fig5_uscan`, `dpnlab sweep "
             "experiment=fig5`, `dpnlab sweep experiment=fig5_cpu`, `dpnlab sweep experiment=fig5_cpu_15dof`, `dpnlab "
             "sweep experiment=fig5_cpu_25dof`.\n") in fig5
     fig7 = page.split("## Fig. 7")[1].split("## Fig. 9")[0]
