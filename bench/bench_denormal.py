@@ -29,7 +29,7 @@ from common import bench_cfg, describe, start, write
 
 from dpnlab.agents import agent_class
 from dpnlab.agents.dqn import make_adam
-from dpnlab.precision import cpu_float_mode
+from dpnlab.seeds.precision import cpu_float_mode
 
 TINY = torch.finfo(torch.float32).tiny
 

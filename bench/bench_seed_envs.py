@@ -1,4 +1,4 @@
-"""S cloth envs stepped in lockstep (``dpnlab.seed_envs.SeedEnvs``): in-process vs one worker each.
+"""S cloth envs stepped in lockstep (``dpnlab.seeds.envs.SeedEnvs``): in-process vs one worker each.
 
 Run: ``python bench/bench_seed_envs.py [--task handkerchief] [--sizes 1,2,5] [--steps 6]
 [--rounds 3]``. For each S, both pools are built once (their start time is reported apart),
@@ -11,7 +11,7 @@ pickle round trip per step (~0.1 ms for an 84x84 frame), negligible beside a clo
 Writes ``runs/bench/seed_envs.json``: the numbers per round, the machine (cores, affinity,
 load average before and after, platform, MUJOCO_GL) and ``--note`` (say there whether the
 machine was busy). Worker env_fns are ``functools.partial(gym.make, ...)`` like
-``dpnlab.loop.make_env`` builds them, without importing torch in the workers.
+``dpnlab.seed_run.make_env`` builds them, without importing torch in the workers.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dpnlab.seed_envs import SeedEnvs, wants_processes  # noqa: E402
+from dpnlab.seeds.envs import SeedEnvs, wants_processes  # noqa: E402
 
 
 def env_fn(task: str, steps: int):

@@ -8,7 +8,7 @@ measured one after another in one bench run, each with ``threads=<--threads>``:
 - S seeds, ``learn.parallel_seeds=1``: every update on ``threads`` threads, seed after seed
   (what a group did before learn.parallel_seeds);
 - S seeds, ``learn.parallel_seeds=auto``: ``min(S, threads)`` seeds updated at once, one torch
-  thread each (:class:`dpnlab.seed_threads.SeedThreads`).
+  thread each (:class:`dpnlab.seeds.threads.SeedThreads`).
 
 Printed: the wall time of the iterations (process wall minus start-up: from the first run's
 start to the last iteration's end in the store) and of the whole process, and their ratios to

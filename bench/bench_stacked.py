@@ -1,7 +1,7 @@
 """Seeds trained together: samples/s of gradient work, stacked vs S sequential single-seed updates.
 
 The claim tested is that at batch 32 the Nature CNN is overhead-bound on a CPU, so putting S
-seeds' minibatches through one pass (dpnlab/stacked.py) gives more samples per second than S
+seeds' minibatches through one pass (dpnlab/seeds/stacked.py) gives more samples per second than S
 single-seed updates, and bf16 gains more at the larger effective batch. This measures it in
 one process, alternating the variants round by round (so a busy neighbour or a frequency
 change hits all of them alike), on Table 1's shape: 84×84×1 obs, 25 actions (reacher 5-DOF),
@@ -47,8 +47,8 @@ from torch import nn
 
 from dpnlab.agents import agent_class, dqn
 from dpnlab.memory import Memory
-from dpnlab.stacked import StackedAgents
-from dpnlab.stacked_forward import StackedForward
+from dpnlab.seeds.stacked import StackedAgents
+from dpnlab.seeds.stacked_forward import StackedForward
 
 VARIANTS = ("sequential", "vmap", "grouped", "grouped_cl", "grouped_compile")
 

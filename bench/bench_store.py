@@ -2,7 +2,7 @@
 
 Every new working directory (a user's first run there, every CLI test) starts a new sqlite store.
 MLflow creates one by running its schema migrations; dpnlab copies an empty migrated schema built
-once per MLflow version (dpnlab.tracking.schema_template). Measured, alternating in one run:
+once per MLflow version (dpnlab.store.tracking.schema_template). Measured, alternating in one run:
 
 - ``open_store`` alone, in this process, on a new file: ``DPNLAB_CACHE_DIR=off`` (MLflow migrates)
   vs a warm cache (the copy);
@@ -28,7 +28,7 @@ from pathlib import Path
 import common  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch loads libgomp)
 from common import describe, machine_info, write
 
-from dpnlab import tracking
+from dpnlab.store import tracking
 
 
 def open_once(cache: str) -> float:

@@ -22,7 +22,7 @@ Reported per variant, with the ratio to S=1: the target is ≤ 2× for S=5 (Tabl
 
 Run: ``python bench/bench_table1.py [--task reacher|handkerchief] [--sizes 1,5]
 [--stacks off,grouped] [--iterations 3] [--epochs 2,8] [--threads 2] [--check]``. The cloth
-tasks step their envs in one worker process per seed (``dpnlab.seed_envs``) when S > 1.
+tasks step their envs in one worker process per seed (``dpnlab.seeds.envs``) when S > 1.
 → runs/bench/table1_<task>.json
 """
 

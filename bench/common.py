@@ -43,7 +43,7 @@ def setup(threads: int, seed: int = 0) -> None:
     default, or ``BENCH_FLUSH_DENORMAL=0``) and the global seeds, before any work."""
     import torch
 
-    from dpnlab.precision import cpu_float_mode
+    from dpnlab.seeds.precision import cpu_float_mode
     torch.set_num_threads(threads)
     cpu_float_mode(os.environ.get("BENCH_FLUSH_DENORMAL", "1") != "0")
     try:

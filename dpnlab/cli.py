@@ -24,12 +24,13 @@ from hydra.errors import HydraException, MissingConfigException
 from omegaconf import ListConfig, OmegaConf
 from omegaconf.errors import InterpolationResolutionError, OmegaConfBaseException
 
+from dpnlab.config import ConfigError, check_branch_keys, validate
+
 # Only what parsing and validating the user's input needs (the config, the signal guard) is
 # imported here. A command's own module (torch, MLflow, pandas under it) is imported by the
 # dispatch below, once the input has passed: a bad value fails fast (`dpnlab train eta=-1`
 # in about a second), before any of them loads. This is the one place dpnlab imports late.
-from dpnlab.commands.guard import deferred_signals, interrupted_line, signal_handlers
-from dpnlab.config import ConfigError, check_branch_keys, validate
+from dpnlab.jobs.ending import deferred_signals, interrupted_line, signal_handlers
 
 USAGE = """usage: dpnlab <command> [hydra overrides...]
 
@@ -52,7 +53,8 @@ options of the Hydra commands: --cfg job (print the config), --help (Hydra's hel
 """
 
 # commands that take their own key=value arguments: "module:function(argv) -> exit code"
-PLAIN = {"report": "dpnlab.report:main", "rollout": "dpnlab.rollout:main", "gradcam": "dpnlab.rollout:gradcam_main",
+PLAIN = {"report": "dpnlab.commands.report:main", "rollout": "dpnlab.commands.rollout:main",
+         "gradcam": "dpnlab.commands.rollout:gradcam_main",
          "claims": "dpnlab.commands.claims:main", "import": "dpnlab.commands.import_runs:main",
          "results": "dpnlab.commands.results:main", "branches": "dpnlab.commands.branches:main"}
 
@@ -117,7 +119,7 @@ def preflight(overrides: list[str], multirun: bool = False) -> str | None:
     except HydraException as err:
         return _one_line(err) + _quote_hint(overrides)
     keys = [o.get_key_element().lstrip("+~") for o in parsed]
-    if "branch" in keys:   # the rest is the checkpoint's: checked by the job (dpnlab.commands.branch)
+    if "branch" in keys:   # the rest is the checkpoint's: checked by the job (dpnlab.jobs.branch)
         try:
             check_branch_keys(keys)
         except ConfigError as err:
@@ -306,7 +308,7 @@ def _run_hydra(job_name: str, argv: list[str]) -> int:
     # options first: Hydra's parser takes the overrides as one run of arguments
     sys.argv = [f"dpnlab {job_name}", *options, *flags, f"hydra.job.name={job_name}", *rest]
     # the input passed: now the command's modules (torch, MLflow) load
-    JobState = _command("dpnlab.commands.common:JobState")
+    JobState = _command("dpnlab.jobs.job_info:JobState")
     sweep = importlib.import_module("dpnlab.commands.sweep")
     SweepSummary, report_sweep = sweep.SweepSummary, sweep.report_sweep
     app = hydra.main(version_base=None, config_path=_CONF, config_name="config")(_command(HYDRA[job_name]))

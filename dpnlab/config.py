@@ -57,7 +57,7 @@ class LearnConfig:
     update_every: str = "episode"
     eval_episodes: int = 1
     diverge_above: float = 1.0e6
-    precision: str = "fp32"   # fp32 | bf16 | auto: the network passes of the updates (dpnlab.precision)
+    precision: str = "fp32"   # fp32 | bf16 | auto: the network passes of the updates (dpnlab.seeds.precision)
     stack: str = "auto"       # auto | off | vmap | grouped: a group's updates stacked or seed by seed
     parallel_seeds: str = "auto"  # auto | n >= 1: seeds of a group updated at once, one torch thread each
     grad_clip: float = 0.0    # > 0: clip each step's total gradient norm to this (0 = off)
@@ -125,14 +125,14 @@ class ReportConfig:
 @dataclass
 class Config:
     seed: int = 0
-    seeds: Optional[list[int]] = None   # train these seeds together in one process (dpnlab.group)
+    seeds: Optional[list[int]] = None   # train these seeds together in one process (dpnlab.seeds.group)
     eta: float = 1.0
     iterations: int = 16
     device: str = "auto"
     threads: int = 2
-    flush_denormal: bool = True   # FTZ/DAZ on the CPU (dpnlab.precision.cpu_float_mode)
+    flush_denormal: bool = True   # FTZ/DAZ on the CPU (dpnlab.seeds.precision.cpu_float_mode)
     resume: Optional[str] = None
-    branch: Optional[str] = None   # a checkpoint to start a new run from (dpnlab.commands.branch)
+    branch: Optional[str] = None   # a checkpoint to start a new run from (dpnlab.jobs.branch)
     keep_checkpoints: bool = False   # keep checkpoint-<i>.pt beside checkpoint.pt after each iteration
     note: Optional[str] = None   # free text logged as a param: what a preset scales down (shown on report figures)
     learn: LearnConfig = field(default_factory=LearnConfig)
@@ -341,7 +341,7 @@ def gl_error(err: BaseException, task: str) -> ConfigError | None:
                        "use MUJOCO_GL=egl or osmesa, or leave it unset for dpnlab to choose")
 
 
-#: what a branch (``branch=``, dpnlab.commands.branch) keeps from its checkpoint whatever the command line says
+#: what a branch (``branch=``, dpnlab.jobs.branch) keeps from its checkpoint whatever the command line says
 _SHAPE = "it shapes the checkpoint's memory D, its minibatches or its iterations"
 BRANCH_FIXED = {"learn.memory": _SHAPE, "learn.batch_size": _SHAPE, "learn.steps": _SHAPE, "learn.episodes": _SHAPE,
                 "learn.optimizer": "the checkpoint's optimiser state is its optimiser's (change learn.lr instead)",

@@ -2,7 +2,7 @@
 
 The lowest layer of dpnlab (it imports nothing of ours), so any module may raise or catch them;
 the modules that own the situation re-export theirs (``dpnlab.config.ConfigError``,
-``dpnlab.metrics.Diverged``, ``dpnlab.demos.DemoError``, ``dpnlab.commands.guard.RunBusy``).
+``dpnlab.metrics.Diverged``, ``dpnlab.demos.DemoError``, ``dpnlab.jobs.ending.RunBusy``).
 """
 
 from __future__ import annotations

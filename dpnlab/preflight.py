@@ -24,7 +24,7 @@ from pathlib import Path
 from dpnlab.config import Config, ConfigError, gl_error
 from dpnlab.envs import make_env
 from dpnlab.errors import size_text
-from dpnlab.tracking import default_uri, runs_root, sqlite_path
+from dpnlab.store.tracking import default_uri, runs_root, sqlite_path
 
 PROBE_SECONDS = 3.0           # one try at a tracking server (MLflow itself retries for minutes)
 MEMORY_FRACTION = 0.9         # of the memory available now, for the local memory D
@@ -96,7 +96,7 @@ def probe_env(cfg: Config) -> tuple[int, ...]:
 def check_memory(cfg: Config, obs_shape: tuple[int, ...] | None) -> None:
     """D (or DQN's replay) is allocated up front as two uint8 image tensors: capacity × 2 × obs."""
     obs_shape = obs_shape or probe_env(cfg)
-    if cfg.learn.update_every == "step":     # the same capacity rule as dpnlab.loop.Run
+    if cfg.learn.update_every == "step":     # the same capacity rule as dpnlab.seed_run.Run
         key, capacity = "algo.replay", min(cfg.algo.replay, cfg.total_steps + cfg.learn.demo_samples)
     else:
         key, capacity = "learn.memory", cfg.learn.memory

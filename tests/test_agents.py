@@ -11,9 +11,9 @@ import torch
 from dpnlab import targets
 from dpnlab.agents import agent_class, dpn, dqn
 from dpnlab.config import validate
-from dpnlab.loop import Run, read_checkpoint
 from dpnlab.memory import Memory
 from dpnlab.nets import ImageNet
+from dpnlab.seed_run import Run, read_checkpoint
 
 SMALL_OBS = (36, 36, 1)     # the smallest image the Nature torso accepts with a 1x1 output: fast
 CPU = torch.device("cpu")

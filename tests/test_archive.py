@@ -19,8 +19,8 @@ from conftest import error_lines, run_cli, run_count
 from mlflow.tracking import MlflowClient
 from test_report import store, written  # noqa: F401  (the synthetic store and its report)
 
-from dpnlab import archive, report
-from dpnlab.commands import import_runs
+from dpnlab.commands import import_runs, report
+from dpnlab.store import archive
 
 
 @pytest.fixture(scope="module")

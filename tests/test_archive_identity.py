@@ -20,10 +20,10 @@ from conftest import error_lines
 from mlflow.entities import ViewType
 from mlflow.tracking import MlflowClient
 
-from dpnlab import archive, report
 from dpnlab.commands import claims as claims_cmd
-from dpnlab.commands import import_runs
+from dpnlab.commands import import_runs, report
 from dpnlab.config import ReportConfig
+from dpnlab.store import archive
 
 T0 = 1_797_000_000_000          # ms
 STEPS = (150, 300, 450)

@@ -52,7 +52,7 @@ def source(tmp_path_factory) -> SimpleNamespace:
     """The smoke source run, trained in-process as ``dpnlab train`` does, keeping its checkpoints."""
     from dpnlab.commands.train import train
     from dpnlab.config import compose
-    from dpnlab.tracking import resolve_uri
+    from dpnlab.store.tracking import resolve_uri
     cwd = tmp_path_factory.mktemp("branch")
     here = os.getcwd()
     os.chdir(cwd)
@@ -86,7 +86,7 @@ def _experiments(client: MlflowClient) -> list[str]:
 
 # ------------------------------------------------------------------------- keep_checkpoints
 def test_keep_checkpoints_leaves_one_loadable_checkpoint_per_completed_iteration(source):
-    from dpnlab.loop import read_checkpoint
+    from dpnlab.seed_run import read_checkpoint
     kept = sorted(p.name for p in source.dir.glob("checkpoint*.pt"))
     assert kept == ["checkpoint-1.pt", "checkpoint-2.pt", "checkpoint.pt"]
     assert not list(source.dir.glob("*.tmp"))
@@ -174,7 +174,7 @@ def test_the_branch_table_lists_each_variant_with_its_growth_beside_the_source(s
 def test_growth_of_a_hand_made_store_is_the_geometric_mean_of_consecutive_ratios(tmp_path):
     """max |P| of 2, 4, 8 over three target updates: growth 2.0; the loss first → last and the
     mean epochs as logged; the source row has no target updates in the window."""
-    from dpnlab.tracking import open_store
+    from dpnlab.store.tracking import open_store
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = open_store(uri)
     exp = client.create_experiment("hand", artifact_location=(tmp_path / "art").as_uri())
@@ -214,7 +214,7 @@ def test_branches_bad_input_is_one_line_and_writes_nothing(source, args, needle)
 
 
 def test_branches_of_a_run_without_any_is_one_line(tmp_path):
-    from dpnlab.tracking import open_store
+    from dpnlab.store.tracking import open_store
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = open_store(uri)
     lone = client.create_run(client.create_experiment("lone", artifact_location=(tmp_path / "a").as_uri()))

@@ -19,10 +19,10 @@ from conftest import error_lines, run_cli
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
-from dpnlab import claims, results_page
 from dpnlab.commands import claims as claims_cmd
 from dpnlab.commands import import_runs
-from dpnlab.report_data import GROUP, claim_summary, prepare
+from dpnlab.reporting import claims, results_page
+from dpnlab.reporting.aggregate import GROUP, claim_summary, prepare
 
 STEPS = (150, 300, 450)
 

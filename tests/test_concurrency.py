@@ -1,7 +1,7 @@
 """Parallel writers on ONE embedded sqlite store.
 
 Four processes open a *fresh* store at the same instant (with a fresh cache they race to build
-the schema template of dpnlab.tracking; with the cache off MLflow's schema creation and
+the schema template of dpnlab.store.tracking; with the cache off MLflow's schema creation and
 alembic migrations race: "table alembic_version already exists", "duplicate column name"),
 then each logs many metric batches at the same time. Every value must arrive and no
 writer may fail on "database is locked".
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from dpnlab import tracking
+from dpnlab.store import tracking
 
 WRITERS = 4
 ITERATIONS = 200
@@ -26,7 +26,7 @@ KEYS = [f"m{k}" for k in range(8)]
 def _writer(uri: str, art: str, idx: int, barrier, queue) -> None:
     """One job: open the store, create a run, log ITERATIONS batches of len(KEYS) metrics."""
     try:
-        from dpnlab import tracking as t
+        from dpnlab.store import tracking as t
         barrier.wait(timeout=120)                 # all four open the fresh store at once
         t0 = time.monotonic()
         tr = t.Tracker(uri, "stress", artifacts=art)
@@ -111,7 +111,7 @@ def test_retry_backs_off_on_locked_and_only_on_locked(monkeypatch):
 
 
 def _hold_lock(db: str, held, release) -> None:
-    from dpnlab.tracking import store_lock
+    from dpnlab.store.tracking import store_lock
     with store_lock(Path(db)):
         held.set()
         release.wait(30)

@@ -134,7 +134,7 @@ def test_the_report_draws_each_seed_per_target_update():
     """updates.png: max(|min P|, |max P|) per target update, one line per seed, the diverged seed too."""
     import pandas as pd
 
-    from dpnlab.report_figures import draw_updates
+    from dpnlab.reporting.plots import draw_updates
     runs = pd.DataFrame({"run_id": ["a", "b"], "state": ["finished", "diverged"], "task": "reacher", "n_dof": 5,
                          "algo": "dpn", "init": "none", "eta": 1.0, "variant": "", "seed": [0, 1]})
     rows = []
@@ -155,7 +155,7 @@ def test_iterations_are_counted_on_samples_never_on_target_update_indices():
     iterations of their own, or a run of 8 iterations with 80 target updates reads as 88."""
     import pandas as pd
 
-    from dpnlab.report_data import common_last, history, with_iterations
+    from dpnlab.reporting.aggregate import common_last, history, with_iterations
     rows = [("a", "train/avg_reward", s, -1.0) for s in (150, 300)]
     rows += [("a", "update/out_max", i, float(i)) for i in range(1, 21)]
     rows += [("a", "bellman_error_fixed_norm", s, 0.5) for s in (150, 300)]

@@ -13,11 +13,11 @@ import pytest
 import torch
 from conftest import error_lines, run_cli, run_count
 
-from dpnlab.commands.group_job import seed_config
 from dpnlab.config import compose
-from dpnlab.group import Group
-from dpnlab.loop import Run
+from dpnlab.jobs.group_job import seed_config
 from dpnlab.metrics import Diverged, episode_outcome, outcome_metrics
+from dpnlab.seed_run import Run
+from dpnlab.seeds.group import Group
 
 BASE = ["experiment=smoke", "device=cpu", "threads=1", "learn.epochs=3", "iterations=2"]
 

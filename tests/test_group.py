@@ -1,4 +1,4 @@
-"""Seeds trained together (``seeds=[...]``, dpnlab/group.py): each seed of a group
+"""Seeds trained together (``seeds=[...]``, dpnlab/seeds/group.py): each seed of a group
 learns exactly what it learns alone, a diverged seed stops alone, and a 2-seed group's MLflow
 runs and checkpoints are complete and resume after ``kill -9``.
 
@@ -24,12 +24,12 @@ from conftest import cli_env, dpnlab_command, run_cli, run_count
 from mlflow.tracking import MlflowClient
 from test_cli import run_inproc
 
-from dpnlab import precision
-from dpnlab.commands.group_job import seed_config
 from dpnlab.config import compose
-from dpnlab.group import Group
-from dpnlab.loop import Run
+from dpnlab.jobs.group_job import seed_config
 from dpnlab.metrics import Diverged
+from dpnlab.seed_run import Run
+from dpnlab.seeds import precision
+from dpnlab.seeds.group import Group
 
 TOL = 3e-5          # max |θ_group − θ_single| (tests/test_stacked.py: under a third of one Adam step)
 BASE = ["experiment=smoke", "device=cpu", "threads=1", "learn.epochs=3", "iterations=2"]
@@ -257,7 +257,7 @@ def test_cloth_group_steps_its_envs_in_worker_processes_and_equals_single_runs(t
 @pytest.mark.parametrize("algo,init", [("ddpn", "demo"), ("dqn_episode", "none")])
 def test_seeds_updated_side_by_side_equal_one_thread_single_runs(algo, init, tmp_path):
     """threads=2 on a CPU: learn.parallel_seeds=auto updates the two seeds at once, one torch
-    thread each (dpnlab.seed_threads.SeedThreads). Each seed computes exactly what a single run with
+    thread each (dpnlab.seeds.threads.SeedThreads). Each seed computes exactly what a single run with
     threads=1 does — every metric, every weight — and the main thread keeps its two threads."""
     cfg = compose([*BASE, f"algo={algo}", f"init={init}", "seeds=[0,1]", "threads=2"])
     runs = [Run(seed_config(cfg, s), tmp_path) for s in cfg.seeds]
@@ -302,7 +302,7 @@ def test_parallel_seeds_choice():
     """auto: min(S, threads) on a CPU when the update is seed by seed; 1 when it is stacked or
     on CUDA; a number is capped at S. A bad value is one line naming the key."""
     from dpnlab.config import ConfigError
-    from dpnlab.precision import resolve_parallel
+    from dpnlab.seeds.precision import resolve_parallel
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     assert resolve_parallel("auto", cpu, 4, 2, False) == 2
     assert resolve_parallel("auto", cpu, 1, 2, False) == 1

@@ -80,11 +80,14 @@ def test_design_page_lists_the_layers_of_the_contract():
     assert [layer for layer, _ in listed] == layers, (
         "docs/design.md lists other layers than pyproject.toml's contract; it should read, highest first:\n"
         + "\n".join(layers))
-    commands = [short(layer, "dpnlab.commands.") for layer in contracts()["commands"]["layers"]]
-    described = dict(listed)["commands"]
-    assert [part.strip() for part in described.split(">")] == commands, (
-        "docs/design.md: the commands line should read " + "  >  ".join(commands))
-
+    described = dict(listed)
+    packages = [c for c in contracts().values()
+                if c["type"] == "layers" and c["id"] != "layers" and c["id"] in described]
+    assert {c["id"] for c in packages} >= {"commands", "jobs", "store", "seeds", "reporting", "pictures"}
+    for contract in packages:
+        ladder = [short(layer, f"dpnlab.{contract['id']}.") for layer in contract["layers"]]
+        assert [part.strip() for part in described[contract["id"]].split(">")] == ladder, (
+            f"docs/design.md: the {contract['id']} line should read " + "  >  ".join(ladder))
 
 if __name__ == "__main__":   # the layers as docs/design.md's block lists them
     print("\n".join(short(layer, "dpnlab.") for layer in contracts()["layers"]["layers"]))

@@ -1,6 +1,6 @@
 """Seeded learning tests: DDPN on the image reacher beats the random policy within a small budget.
 
-The runs use :class:`dpnlab.loop.Run` in-process (the loop ``dpnlab train`` drives, minus the
+The runs use :class:`dpnlab.seed_run.Run` in-process (the loop ``dpnlab train`` drives, minus the
 MLflow logging of the same per-iteration metric dicts), with Table 1's M=5 episodes of T=30
 steps and N=2 target updates per episode, but a smaller budget: I iterations, U=5 epochs,
 local memory E=150 and Adam lr 1e-3 (the default 1e-4 with U=80, E=450 needs many minutes).
@@ -40,7 +40,7 @@ import numpy as np
 import pytest
 
 from dpnlab.config import validate
-from dpnlab.loop import Run, episode_seed
+from dpnlab.seed_run import Run, episode_seed
 
 SMALL_BUDGET = ["learn.memory=150", "learn.epochs=5", "learn.lr=1e-3"]
 MARGIN = 0.02          # per-step reward; measured margins are 0.04-0.10

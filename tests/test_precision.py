@@ -1,12 +1,12 @@
-"""learn.precision resolution (dpnlab.precision): fp32 | bf16 | auto by device and CPU flags."""
+"""learn.precision resolution (dpnlab.seeds.precision): fp32 | bf16 | auto by device and CPU flags."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from dpnlab import precision
 from dpnlab.config import ConfigError
+from dpnlab.seeds import precision
 
 CPU = torch.device("cpu")
 CUDA = torch.device("cuda")
@@ -118,13 +118,13 @@ def test_stack_off_with_bf16_is_a_config_error():
 _FLUSH_PROBE = r"""
 import sys, threading, torch
 from dpnlab.config import compose
-from dpnlab.loop import Run
+from dpnlab.seed_run import Run
 from pathlib import Path
 cfg = compose(["experiment=smoke", "threads=2", f"flush_denormal={sys.argv[1]}", "tracking.uri=sqlite:///x.db"])
 run = Run(cfg, Path("r"))
 x = torch.full((1 << 22,), 1e-39)       # 4 M denormals: every OpenMP thread computes a share of x * 1
 out = {"main": int((x * 1.0).count_nonzero())}
-def seed_thread():                       # a seed thread (dpnlab.seed_threads) is started after the Run
+def seed_thread():                       # a seed thread (dpnlab.seeds.threads) is started after the Run
     torch.set_num_threads(1)
     out["thread"] = int((x * 1.0).count_nonzero())
 t = threading.Thread(target=seed_thread); t.start(); t.join()

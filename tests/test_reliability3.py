@@ -59,8 +59,8 @@ RANDOM_STOPS = """
     import os, random, signal, sys, threading, time
     from pathlib import Path
     import dpnlab.metrics  # noqa: F401  (imported before any signal flies)
-    from dpnlab.commands.guard import Phase, ended_run, signal_handlers
-    from dpnlab.tracking import Tracker
+    from dpnlab.jobs.ending import Phase, ended_run, signal_handlers
+    from dpnlab.store.tracking import Tracker
     root, n, seed = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
     rng = random.Random(seed)
     uri = f"sqlite:///{root / 'runs' / 'mlflow.db'}"
@@ -114,11 +114,11 @@ def test_stops_at_random_moments_of_many_short_runs_end_each_run_and_never_hang(
 BUSY_STOP = """
     import sys, time
     from pathlib import Path
-    from dpnlab.commands import guard
-    from dpnlab.commands.guard import Phase, ended_run, signal_handlers
-    from dpnlab.tracking import Tracker
+    from dpnlab.jobs import ending
+    from dpnlab.jobs.ending import Phase, ended_run, signal_handlers
+    from dpnlab.store.tracking import Tracker
     root, limit = Path(sys.argv[1]), float(sys.argv[2])
-    guard.STOP_LIMIT, guard.STOP_SECONDS = limit, 1.0
+    ending.STOP_LIMIT, ending.STOP_SECONDS = limit, 1.0
     with signal_handlers():
         tracker = Tracker(f"sqlite:///{root / 'runs' / 'mlflow.db'}", "busy", str(root / "art"))
         with ended_run(tracker, root, Phase()):
@@ -180,27 +180,27 @@ def test_a_stop_on_a_store_that_stays_busy_is_bounded(tmp_path):
 def test_a_signal_inside_mlflow_code_outside_the_tracker_is_held_until_it_returns():
     """A client call made directly (``MlflowClient.get_run`` in the sweep's mark of killed jobs):
     the stop waits for the store's frames to be gone, then arrives."""
-    from dpnlab.commands import guard
+    from dpnlab.jobs import ending
     ns = {"__name__": "sqlalchemy.orm.fake", "sys": sys}
     exec("def frame():\n    return sys._getframe()", ns)
     inside = ns["frame"]()
-    with guard.signal_handlers():
+    with ending.signal_handlers():
         try:
-            guard._handler(signal.SIGTERM, inside)        # as if it landed in sqlalchemy: held
-        except guard.Interrupted:
+            ending._handler(signal.SIGTERM, inside)        # as if it landed in sqlalchemy: held
+        except ending.Interrupted:
             pytest.fail("the stop was raised inside the store's code")
-        assert guard._STATE["pending"] == signal.SIGTERM
-        with pytest.raises(guard.Interrupted) as err:      # delivered out here (the SIGALRM poll)
+        assert ending._STATE["pending"] == signal.SIGTERM
+        with pytest.raises(ending.Interrupted) as err:      # delivered out here (the SIGALRM poll)
             time.sleep(2)
         assert err.value.signum == signal.SIGTERM
-    assert guard._STATE == {"deferring": 0, "pending": 0, "stopping": 0}
+    assert ending._STATE == {"deferring": 0, "pending": 0, "stopping": 0}
 
 
 def test_a_stop_inside_a_tracker_call_is_raised_when_the_call_returns(tmp_path):
-    from dpnlab.commands import guard
-    from dpnlab.tracking import store_call
-    with guard.signal_handlers():
-        with pytest.raises(guard.Interrupted):
+    from dpnlab.jobs import ending
+    from dpnlab.store.tracking import store_call
+    with ending.signal_handlers():
+        with pytest.raises(ending.Interrupted):
             with store_call():
                 os.kill(os.getpid(), signal.SIGINT)
                 time.sleep(0.2)                   # the handler ran here and held the stop
@@ -214,7 +214,7 @@ def test_cli_runs_stopped_at_random_moments_end_killed_and_resume(tmp_path):
     metric writes, the end): every run ends with a true status, within seconds of the signal."""
     import random
     rng = random.Random(3)
-    from dpnlab.tracking import open_store
+    from dpnlab.store.tracking import open_store
     open_store(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")
     for k in range(6):
         sig = rng.choice([signal.SIGINT, signal.SIGTERM])
@@ -243,8 +243,8 @@ def _group_cfg(*extra: str):
 
 
 def _single_history(cfg, seed: int, root: Path) -> list[dict]:
-    from dpnlab.commands.group_job import seed_config
-    from dpnlab.loop import Run
+    from dpnlab.jobs.group_job import seed_config
+    from dpnlab.seed_run import Run
     run = Run(seed_config(cfg, seed), root)
     run.initialise()
     return [{k: v for k, v in run.iteration().items() if not k.startswith("time/")} for _ in range(cfg.iterations)]
@@ -258,10 +258,10 @@ def _assert_equals_single(cwd: Path, run, hist: list[dict]) -> None:
 
 def test_a_seed_diverging_in_demo_initialisation_stops_alone(tmp_path, monkeypatch, one_thread):
     """Seed 1's demonstrations carry an inf reward: Algorithm 2 diverges for it alone."""
-    from dpnlab import loop
-    from dpnlab.commands.group_job import train_group
+    from dpnlab import seed_run
+    from dpnlab.jobs.group_job import train_group
     monkeypatch.chdir(tmp_path)
-    real = loop.demonstrations
+    real = seed_run.demonstrations
 
     def poisoned(cfg, env, root):
         batch, source = real(cfg, env, root)
@@ -269,7 +269,7 @@ def test_a_seed_diverging_in_demo_initialisation_stops_alone(tmp_path, monkeypat
             batch.rewards[:] = math.inf
         return batch, source
 
-    monkeypatch.setattr(loop, "demonstrations", poisoned)
+    monkeypatch.setattr(seed_run, "demonstrations", poisoned)
     cfg = _group_cfg("init=demo")
     rows = train_group(cfg, out_dir=tmp_path / "g")
     assert [r["status"] for r in rows] == ["finished", "diverged"]
@@ -277,7 +277,7 @@ def test_a_seed_diverging_in_demo_initialisation_stops_alone(tmp_path, monkeypat
     assert runs[1].info.status == "FAILED" and runs[1].data.tags["status"] == "diverged"
     assert runs[1].data.tags["ended_in"] == "initialisation" and runs[1].data.tags["diverged_iteration"] == "0"
     assert runs[0].info.status == "FINISHED"
-    monkeypatch.setattr(loop, "demonstrations", real)
+    monkeypatch.setattr(seed_run, "demonstrations", real)
     _assert_equals_single(tmp_path, runs[0], _single_history(cfg, 0, tmp_path))
 
 
@@ -285,11 +285,11 @@ def test_a_seed_diverging_in_demo_initialisation_stops_alone(tmp_path, monkeypat
 def test_a_seed_diverging_at_its_checkpoint_stops_alone(tmp_path, monkeypatch, one_thread, where):
     """A Diverged raised in the phases after Algorithm 2 or an iteration (the checkpoint) for
     seed 1 ends seed 1 alone (it ended the whole group: every seed's guard saw it)."""
-    from dpnlab import loop
-    from dpnlab.commands.group_job import train_group
+    from dpnlab import seed_run
+    from dpnlab.jobs.group_job import train_group
     from dpnlab.metrics import Diverged
     monkeypatch.chdir(tmp_path)
-    real = loop.Run.save_checkpoint
+    real = seed_run.Run.save_checkpoint
     at = 0 if where == "initialisation" else 1
 
     def save(self, path, run_id):
@@ -297,7 +297,7 @@ def test_a_seed_diverging_at_its_checkpoint_stops_alone(tmp_path, monkeypatch, o
             raise Diverged("poisoned: non-finite parameters in the checkpoint")
         return real(self, path, run_id)
 
-    monkeypatch.setattr(loop.Run, "save_checkpoint", save)
+    monkeypatch.setattr(seed_run.Run, "save_checkpoint", save)
     cfg = _group_cfg("iterations=3", "init=demo")
     rows = train_group(cfg, out_dir=tmp_path / "g")
     assert [r["status"] for r in rows] == ["finished", "diverged"]
@@ -305,14 +305,14 @@ def test_a_seed_diverging_at_its_checkpoint_stops_alone(tmp_path, monkeypatch, o
     assert runs[1].info.status == "FAILED" and runs[1].data.tags["ended_in"] == where
     assert runs[1].data.tags["diverged_iteration"] == str(at)
     assert runs[0].info.status == "FINISHED"
-    monkeypatch.setattr(loop.Run, "save_checkpoint", real)
+    monkeypatch.setattr(seed_run.Run, "save_checkpoint", real)
     _assert_equals_single(tmp_path, runs[0], _single_history(cfg, 0, tmp_path))
 
 
 def test_a_divergence_in_update_p_network_is_recorded_there_not_in_evaluation(tmp_path, monkeypatch, one_thread):
     """Seen: ``ended_in=evaluation`` on runs that diverged in UpdatePNetwork."""
-    from dpnlab.commands.group_job import train_group
-    from dpnlab.group import Group
+    from dpnlab.jobs.group_job import train_group
+    from dpnlab.seeds.group import Group
     monkeypatch.chdir(tmp_path)
     real = Group.iteration
     calls = []
@@ -336,7 +336,7 @@ def test_a_divergence_in_update_p_network_is_recorded_there_not_in_evaluation(tm
 
 
 def test_the_stop_line_of_a_group_names_every_run(tmp_path):
-    from dpnlab.tracking import open_store
+    from dpnlab.store.tracking import open_store
     open_store(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")
     proc = subprocess.Popen([*dpnlab_command(), "train", *SMOKE, "seeds=[0,1]", "iterations=2", "learn.epochs=100",
                              "hydra.run.dir=runs/g"], cwd=tmp_path, env=cli_env(),
@@ -359,10 +359,10 @@ def test_the_stop_line_of_a_group_names_every_run(tmp_path):
 
 
 def test_a_stop_during_side_by_side_updates_does_not_wait_for_them(tmp_path):
-    """threads=2: the two seeds update at once in dpnlab.seed_threads.SeedThreads (daemon threads). A
+    """threads=2: the two seeds update at once in dpnlab.seeds.threads.SeedThreads (daemon threads). A
     SIGTERM in the middle of a long update (U=3000: minutes) ends both runs KILLED within
     seconds; the updates in flight are abandoned with the process, not awaited."""
-    from dpnlab.tracking import open_store
+    from dpnlab.store.tracking import open_store
     open_store(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")
     proc = subprocess.Popen([*dpnlab_command(), "train", *SMOKE, "threads=2", "seeds=[0,1]", "iterations=2",
                              "learn.epochs=3000", "hydra.run.dir=runs/g"], cwd=tmp_path, env=cli_env(),
@@ -397,16 +397,16 @@ def test_bad_input_found_inside_a_group_job_leaves_no_dirs(tmp_path, capsys, arg
 
 def test_a_stop_before_the_group_runs_exist_leaves_no_dirs(tmp_path, capsys, monkeypatch):
     """SIGTERM while the second seed's env is being built (no MLflow run yet)."""
-    from dpnlab import loop
-    from dpnlab.commands.guard import Interrupted
-    real = loop.Run.__init__
+    from dpnlab import seed_run
+    from dpnlab.jobs.ending import Interrupted
+    real = seed_run.Run.__init__
 
     def init(self, cfg, root):
         if cfg.seed == 1:
             raise Interrupted(signal.SIGTERM)
         real(self, cfg, root)
 
-    monkeypatch.setattr(loop.Run, "__init__", init)
+    monkeypatch.setattr(seed_run.Run, "__init__", init)
     proc = run_inproc(["train", *SMOKE, "seeds=[0,1]"], tmp_path, capsys)
     assert proc.returncode == 143, proc.stderr
     assert error_lines(proc.stderr) == ["dpnlab: interrupted (SIGTERM)"]
@@ -417,20 +417,20 @@ def test_a_stop_before_the_group_runs_exist_leaves_no_dirs(tmp_path, capsys, mon
 
 # ------------------------------------------------------------------------------ 8. group resume
 def test_group_resume_leaves_a_diverged_seed_ended_and_says_so(tmp_path, capsys, monkeypatch):
-    from dpnlab import loop
-    from dpnlab.commands.group_job import train_group
+    from dpnlab import seed_run
+    from dpnlab.jobs.group_job import train_group
     from dpnlab.metrics import Diverged
     monkeypatch.chdir(tmp_path)
-    real = loop.Run.save_checkpoint
+    real = seed_run.Run.save_checkpoint
 
     def save(self, path, run_id):
         if self.cfg.seed == 1 and self.state.iteration == 1:
             raise Diverged("poisoned")
         return real(self, path, run_id)
 
-    monkeypatch.setattr(loop.Run, "save_checkpoint", save)
+    monkeypatch.setattr(seed_run.Run, "save_checkpoint", save)
     train_group(_group_cfg(), out_dir=tmp_path / "g")
-    monkeypatch.setattr(loop.Run, "save_checkpoint", real)
+    monkeypatch.setattr(seed_run.Run, "save_checkpoint", real)
     before = by_seed(tmp_path)
     assert before[1].info.status == "FAILED"
     ckpt = (tmp_path / "g" / "seed1" / "checkpoint.pt").read_bytes()
@@ -448,12 +448,12 @@ def test_group_resume_leaves_a_diverged_seed_ended_and_says_so(tmp_path, capsys,
 KILL_IN_START_UP = """
     import os, signal, sys
     from pathlib import Path
-    from dpnlab import loop
-    from dpnlab.commands import phases
-    from dpnlab.commands.group_job import train_group
+    from dpnlab import seed_run
+    from dpnlab.jobs import tracked_run
+    from dpnlab.jobs.group_job import train_group
     from dpnlab.config import compose
     where = sys.argv[1]
-    real_start, real_save = phases._start, loop.Run.save_checkpoint
+    real_start, real_save = tracked_run._start, seed_run.Run.save_checkpoint
 
     def start(cfg, m, tags):
         if m.seed == 1 and where == "before-run":
@@ -465,7 +465,7 @@ KILL_IN_START_UP = """
             os.kill(os.getpid(), signal.SIGKILL)
         return real_save(self, path, run_id)
 
-    phases._start, loop.Run.save_checkpoint = start, save
+    tracked_run._start, seed_run.Run.save_checkpoint = start, save
     train_group(compose(["experiment=smoke", "threads=1", "seeds=[0,1]"]), out_dir=Path("g"))
 """
 
@@ -494,10 +494,10 @@ def test_group_resume_after_kill_9_during_start_up(tmp_path, capsys, where, one_
 @pytest.fixture(scope="module")
 def done(tmp_path_factory):
     """A finished 2-seed group and a finished single run (seed 3)."""
-    from dpnlab.commands.group_job import train_group
     from dpnlab.commands.train import train
     from dpnlab.config import compose
-    from dpnlab.tracking import resolve_uri
+    from dpnlab.jobs.group_job import train_group
+    from dpnlab.store.tracking import resolve_uri
     d = tmp_path_factory.mktemp("done")
     here = os.getcwd()
     os.chdir(d)
@@ -532,7 +532,7 @@ def test_seeds_that_contradict_are_one_line_exit_2(tmp_path, capsys, done, args,
 # ------------------------------------------------------------------------------ 9. exact resume after the ring wraps
 def test_per_step_dqn_resumed_after_its_replay_wrapped_equals_the_uninterrupted_run(tmp_path, one_thread):
     from dpnlab.config import compose
-    from dpnlab.loop import Run, read_checkpoint
+    from dpnlab.seed_run import Run, read_checkpoint
     cfg = compose([*SMOKE, "device=cpu", "algo=dqn", "algo.replay=16", "iterations=4"])
 
     def strip(m):
@@ -565,7 +565,7 @@ AS_A_WORKER = """
 
 
 def test_sigterm_in_a_job_function_run_outside_dpnlabs_entry_point_ends_the_run_killed(tmp_path):
-    from dpnlab.tracking import open_store
+    from dpnlab.store.tracking import open_store
     open_store(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")
     proc = python(AS_A_WORKER, tmp_path)
     deadline = time.monotonic() + 300
@@ -583,7 +583,7 @@ def test_sigterm_in_a_job_function_run_outside_dpnlabs_entry_point_ends_the_run_
 
 @pytest.mark.slow
 def test_sigterm_to_one_joblib_worker_ends_its_job_killed_and_the_sweep_goes_on(tmp_path):
-    from dpnlab.tracking import open_store
+    from dpnlab.store.tracking import open_store
     open_store(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")
     proc = subprocess.Popen([*dpnlab_command(), "sweep", *SMOKE, "seed=0,1", "iterations=3", "learn.epochs=30",
                              "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "hydra.sweep.dir=runs/sw"],
@@ -609,9 +609,9 @@ def test_sigterm_to_one_joblib_worker_ends_its_job_killed_and_the_sweep_goes_on(
 def test_resume_takes_the_resumable_keys_given_and_the_checkpoints_own_for_the_rest(tmp_path, monkeypatch, one_thread):
     """resume=: the keys of RESUMABLE given on the command line win (threads, flush_denormal, the
     learn.* how-keys, iterations); one not given keeps the checkpoint's value."""
-    from dpnlab.commands.group_job import train_group
-    from dpnlab.commands.resume import resolve_resume
     from dpnlab.config import compose
+    from dpnlab.jobs.group_job import train_group
+    from dpnlab.jobs.resume import resolve_resume
     monkeypatch.chdir(tmp_path)
     train_group(_group_cfg("threads=1"), out_dir=tmp_path / "g")
     given = ["threads=2", "flush_denormal=false", "learn.parallel_seeds=1", "iterations=5"]

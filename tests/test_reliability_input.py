@@ -30,7 +30,7 @@ def _train(cwd: Path, *extra: str) -> SimpleNamespace:
     """A finished smoke run in ``cwd`` (in-process, as the command does: an absolute store URI)."""
     from dpnlab.commands.train import train
     from dpnlab.config import compose
-    from dpnlab.tracking import resolve_uri
+    from dpnlab.store.tracking import resolve_uri
     here = os.getcwd()
     os.chdir(cwd)
     try:
@@ -250,7 +250,7 @@ def test_a_poisoned_store_template_never_poisons_a_store(tmp_path, monkeypatch, 
     copy stayed: the directory's store stayed broken with DPNLAB_CACHE_DIR=off too. Now the
     template is checked against this MLflow's head and tables; a copy MLflow cannot open is
     removed, with the template, and MLflow makes the store."""
-    from dpnlab import tracking
+    from dpnlab.store import tracking
     _fake_template(tmp_path / "cache")
     monkeypatch.setenv("DPNLAB_CACHE_DIR", str(tmp_path / "cache"))
     if check == "the copy's open":            # a template that got past the check: the open catches it

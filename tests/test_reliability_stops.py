@@ -44,7 +44,7 @@ def steps(cwd: Path, run_id: str) -> list[int]:
 
 def new_store(cwd: Path) -> None:
     """The store made beforehand: MLflow's migration lines of a fresh store stay off stderr."""
-    from dpnlab.tracking import open_store
+    from dpnlab.store.tracking import open_store
     open_store(f"sqlite:///{cwd / 'runs' / 'mlflow.db'}")
 
 
@@ -106,7 +106,7 @@ def test_three_runs_started_in_one_second_twice_all_finish(tmp_path):
 
 
 def test_the_clean_up_of_a_refused_run_never_removes_a_dir_a_live_run_holds(tmp_path, monkeypatch):
-    from dpnlab.commands.guard import LOCK, discard_hydra_dir
+    from dpnlab.jobs.ending import LOCK, discard_hydra_dir
     monkeypatch.chdir(tmp_path)
     shared = tmp_path / "runs" / "hydra" / "d" / "shared"
     (shared / ".hydra").mkdir(parents=True)
@@ -127,8 +127,8 @@ STOP_AT = """
     import os, signal, sys
     from pathlib import Path
     import torch
-    from dpnlab import tracking
-    from dpnlab.commands import phases
+    from dpnlab.store import tracking
+    from dpnlab.jobs import tracked_run
     where, sig = sys.argv[1], getattr(signal, sys.argv[2])
     hit = lambda: os.kill(os.getpid(), sig)
     if where == "created":                # the MLflow run exists, its dir has no checkpoint yet
@@ -139,12 +139,12 @@ STOP_AT = """
             return run_id
         tracking.Tracker.start = start
     elif where == "before-run":           # the dir's job.json written, no MLflow run made yet
-        real_job = phases._write_job
+        real_job = tracked_run._write_job
         def write_job(m, cfg, run_id):
             real_job(m, cfg, run_id)
             if run_id is None:
                 hit()
-        phases._write_job = write_job
+        tracked_run._write_job = write_job
     elif where == "checkpoint-write":     # inside the first checkpoint's write: its temp file half-written
         real_save = torch.save
         def save(obj, f, *args, **kwargs):
@@ -160,11 +160,11 @@ STOP_AT = """
             return real_metrics(self, metrics, step)
         tracking.Tracker.log_metrics = log_metrics
     elif where == "artifacts":            # every iteration done, the artifacts not uploaded
-        real_artifacts = phases.log_artifacts
+        real_artifacts = tracked_run.log_artifacts
         def log_artifacts(*args):
             hit()
             return real_artifacts(*args)
-        phases.log_artifacts = log_artifacts
+        tracked_run.log_artifacts = log_artifacts
     from dpnlab.cli import main
     sys.exit(main(["train", "experiment=smoke", "threads=1", "hydra.run.dir=runs/r"]))
 """
@@ -248,14 +248,15 @@ def _fill_on_save(monkeypatch, at_iteration: int, error: Exception, free: int | 
     """The checkpoint of ``at_iteration`` runs out of disk half-way (a temp file half-written)."""
     import torch
 
-    from dpnlab.commands import phases
+    from dpnlab.jobs import tracked_run
+
     real = torch.save
 
     def save(obj, f, *args, **kwargs):
         if isinstance(obj, dict) and obj.get("loop", {}).get("iteration") == at_iteration:
             Path(f).write_bytes(b"\0" * 4096)
             if free is not None:
-                monkeypatch.setattr(phases, "free_bytes", lambda path: free, raising=False)
+                monkeypatch.setattr(tracked_run, "free_bytes", lambda path: free, raising=False)
             raise error
         return real(obj, f, *args, **kwargs)
 
@@ -283,7 +284,7 @@ def test_a_disk_full_under_a_checkpoint_ends_the_run_failed_in_one_line_and_it_r
     assert run.info.status == "FAILED" and run.data.tags["ended_in"] == "checkpoint"
     assert run.data.tags["error"].startswith("NoSpace: no space left on device")
     assert not list(run_dir.glob("*.tmp"))                      # nothing partial beside the checkpoint
-    from dpnlab.loop import read_checkpoint
+    from dpnlab.seed_run import read_checkpoint
     assert read_checkpoint(run_dir)["loop"]["iteration"] == 0   # the last complete one, intact
     monkeypatch.undo()
     res = run_inproc(["train", f"resume={run_dir}"], tmp_path, capsys)
@@ -346,7 +347,7 @@ def test_a_real_full_disk_under_the_run_and_its_store(tmp_path):
         finally:
             con.close()
         assert (status, ended) == ("FAILED", "checkpoint")
-        from dpnlab.loop import read_checkpoint
+        from dpnlab.seed_run import read_checkpoint
         assert read_checkpoint(run_dir)["loop"]["iteration"] in (0, 1)
         assert not list(run_dir.glob("*.tmp"))
     finally:

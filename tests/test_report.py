@@ -19,8 +19,8 @@ from conftest import error_lines, run_cli, run_count
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
-from dpnlab import report
-from dpnlab.report_figures import draw_bellman, draw_curves, draw_epochs, draw_eta, summarize
+from dpnlab.commands import report
+from dpnlab.reporting.plots import draw_bellman, draw_curves, draw_epochs, draw_eta, summarize
 
 STEPS = [150, 300, 450]
 NOTE = "CPU size: U=10 instead of 80, 3 seeds"
@@ -251,8 +251,8 @@ def test_summary_from_hand_built_frames_needs_no_store():
 def test_report_by_splits_groups_and_lines_share_colour_by_algo():
     """``report.by``: runs of one algorithm that differ in a param become separate groups; in
     the curves, an algorithm keeps one colour, solid with demos and dashed without."""
+    from dpnlab.commands.report import split_by
     from dpnlab.config import ConfigError
-    from dpnlab.report import split_by
     runs = pd.DataFrame({"run_id": ["a", "b", "c", "d"], "task": "reacher", "n_dof": 5.0, "algo": "ddpn",
                          "init": ["none", "none", "none", "demo"], "eta": 1.0, "state": "finished",
                          "note": None, "params.learn.gamma": ["0.9", "0.99", "0.99", "0.99"]})
@@ -287,7 +287,7 @@ def test_curves_align_on_the_iteration_and_flag_points_with_fewer_seeds():
     """(a) Runs whose samples per iteration differ (cloth episodes cut short) share one point
     per iteration; a seed resumed for a 4th iteration gives a point of 1 seed, flagged, and the
     final values stay at the common last iteration (3)."""
-    from dpnlab.report_data import seed_curve
+    from dpnlab.reporting.aggregate import seed_curve
     runs, metrics = _frames([{"run_id": r, "seed": float(k)} for k, r in enumerate("abc")],
                             {"a": {"train/avg_reward": [(150, -1.0), (300, -0.5), (450, -0.3)]},
                              "b": {"train/avg_reward": [(140, -0.8), (290, -0.7), (420, -0.1)]},
@@ -314,7 +314,7 @@ def test_groups_split_on_every_param_that_differs_and_say_so():
     """(b) Runs of one algo × init × η with different budgets are separate groups (variant),
     with a warning naming the keys; seed/threads/tracking params and a param an older run
     lacks do not split."""
-    from dpnlab.report_data import prepare
+    from dpnlab.reporting.aggregate import prepare
     p = lambda it, u, threads, zp: {"params.iterations": it, "params.learn.epochs": u, "params.threads": threads,
                                     "params.tracking.uri": f"sqlite:///{threads}", "params.task.zero_pose": zp}
     rows = [{"run_id": "a", **p("16", "3", "1", "+y")}, {"run_id": "b", "seed": 1.0, **p("16", "3", "2", None)},
@@ -341,7 +341,7 @@ def test_u_scan_figure_points_per_u_and_the_per_step_dqn_one_level():
     """epochs.png: a line per algorithm with a point per U (mean over seeds of the final train
     reward, and of the Bellman error over iterations 1-15); the per-step DQN, logged at two U by
     two presets with the same seeds, is one level of its 2 seeds, not a line of 4 runs."""
-    from dpnlab.report_data import prepare
+    from dpnlab.reporting.aggregate import prepare
     rows, hist = [], {}
     for u, ddpn, dpn in (("3", (-0.8, -0.6), (-0.7, -0.7)), ("30", (-0.4, -0.2), (-0.5, -0.3))):
         for algo, finals in (("ddpn", ddpn), ("dpn", dpn)):
@@ -375,7 +375,7 @@ def test_u_scan_figure_points_per_u_and_the_per_step_dqn_one_level():
 
 def test_two_finished_runs_of_one_seed_count_once_latest_kept():
     """(c) The latest finished run of a (config, seed) is kept, the older is a `duplicate`."""
-    from dpnlab.report_data import prepare
+    from dpnlab.reporting.aggregate import prepare
     runs, metrics = _frames([{"run_id": "old", "end_time": 100}, {"run_id": "new", "end_time": 200},
                              {"run_id": "s1", "seed": 1.0, "end_time": 50},
                              {"run_id": "bad", "state": "failed", "end_time": 300}],

@@ -18,8 +18,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from dpnlab import results_page
 from dpnlab.commands import results
+from dpnlab.reporting import results_page
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = (150, 300)

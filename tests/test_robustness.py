@@ -45,14 +45,14 @@ def only_run(cwd: Path):
 
 
 def checkpoint_iteration(path: Path) -> int:
-    from dpnlab.loop import read_checkpoint
+    from dpnlab.seed_run import read_checkpoint
     return int(read_checkpoint(path)["loop"]["iteration"])
 
 
 def start_train(cwd: Path, args: list[str], run_dir: str = "runs/r") -> subprocess.Popen:
     """``dpnlab train`` in the background, on a store created beforehand: MLflow logs its schema
     migrations of a fresh store on stderr, and the test counts the lines there."""
-    from dpnlab.tracking import open_store
+    from dpnlab.store.tracking import open_store
     open_store(f"sqlite:///{cwd / 'runs' / 'mlflow.db'}")
     return subprocess.Popen([*dpnlab_command(), "train", *SMOKE, *args, f"hydra.run.dir={run_dir}"], cwd=cwd,
                             env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -126,7 +126,7 @@ def test_signal_in_each_phase_kills_the_run_and_resume_from_elsewhere_completes_
 def test_divergence_during_demo_initialisation_marks_the_run_failed(tmp_path, capsys):
     """Seen: 'diverged at iteration None … (MLflow run marked FAILED)' with the run RUNNING.
     In-process (the CLI's main): no signal is involved."""
-    from dpnlab.tracking import open_store
+    from dpnlab.store.tracking import open_store
     open_store(f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}")    # no migration lines on stderr
     # η=1e30: exp(η·A) of Eq. 17 overflows at the first minibatch of Algorithm 2
     proc = run_inproc(["train", *SMOKE, "algo=ddpn", "eta=1e30", "init=demo"], tmp_path, capsys)
@@ -169,7 +169,7 @@ def test_a_live_run_dir_is_locked_against_a_second_resume(tmp_path, capsys):
         code, _ = stop(proc, signal.SIGTERM)
     assert code == 143
     assert only_run(tmp_path).info.status == "KILLED"
-    from dpnlab.commands.guard import run_dir_lock
+    from dpnlab.jobs.ending import run_dir_lock
     with run_dir_lock(run_dir):                  # the lock went with the process: a resume may start now
         pass
 
@@ -199,7 +199,7 @@ def test_ui_creates_a_fresh_store_under_the_store_lock(tmp_path, monkeypatch):
     """Without starting a server: ``dpnlab ui`` builds the schema through tracking.open_store
     (the lock training takes) before it becomes the MLflow server."""
     from dpnlab.commands import ui as ui_mod
-    from dpnlab.tracking import sqlite_path
+    from dpnlab.store.tracking import sqlite_path
     seen = {}
 
     def fake_execve(path, cmd, env):
@@ -279,7 +279,7 @@ def test_human_demo_that_cannot_be_saved_goes_to_a_printed_fallback(tmp_path, ca
 def test_files_dpnlab_writes_get_the_users_umask(tmp_path):
     from dpnlab import demos
     from dpnlab.config import compose
-    from dpnlab.loop import Run
+    from dpnlab.seed_run import Run
     old = os.umask(0o022)
     try:
         cfg = compose(SMOKE)
@@ -319,14 +319,14 @@ def test_usage_with_no_arguments_is_an_error_on_stderr_help_is_stdout(tmp_path):
 def test_checkpoint_records_the_resolved_tracking_uri(tmp_path, monkeypatch):
     """What makes resume work from any directory: the URI in the checkpoint is absolute."""
     monkeypatch.chdir(tmp_path)
-    from dpnlab.tracking import resolve_uri
+    from dpnlab.store.tracking import resolve_uri
     assert resolve_uri(None) == f"sqlite:///{tmp_path.resolve() / 'runs' / 'mlflow.db'}"
     assert resolve_uri("sqlite:///rel/m.db") == f"sqlite:///{tmp_path.resolve() / 'rel' / 'm.db'}"
     assert resolve_uri("http://h:5000") == "http://h:5000"
 
 
 def test_discarding_a_hydra_dir_keeps_anything_else(tmp_path, monkeypatch):
-    from dpnlab.commands.guard import discard_hydra_dir
+    from dpnlab.jobs.ending import discard_hydra_dir
     monkeypatch.chdir(tmp_path)
     own = tmp_path / "runs" / "hydra" / "day" / "time"
     (own / ".hydra").mkdir(parents=True)

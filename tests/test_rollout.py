@@ -64,7 +64,7 @@ def gradcammed(trained) -> SimpleNamespace:
 @pytest.fixture(scope="module")
 def loaded(trained):
     """The checkpoint's config and agent, loaded in this process (chdir: the default store)."""
-    from dpnlab.rollout import build_agent, load_run
+    from dpnlab.commands.rollout import build_agent, load_run
     old = os.getcwd()
     os.chdir(trained.cwd)
     try:
@@ -76,7 +76,7 @@ def loaded(trained):
 
 def replay(cfg, reset_seed: int, actions: list[int]):
     """The episode again in a fresh env: observations before each action, renders, rewards."""
-    from dpnlab.loop import make_env
+    from dpnlab.seed_run import make_env
     env = make_env(cfg, render_mode="rgb_array")
     obs, _ = env.reset(seed=reset_seed)
     observations, renders, rewards = [], [env.render()], []
@@ -91,7 +91,7 @@ def replay(cfg, reset_seed: int, actions: list[int]):
 
 # ------------------------------------------------------------------------------- rollout
 def test_rollout_replays_the_greedy_episode_with_the_envs_rewards(trained, rolled, loaded):
-    from dpnlab.loop import episode_seed
+    from dpnlab.seed_run import episode_seed
     record = json.loads((rolled.out / "rollout.json").read_text())
     assert record["run_id"] == trained.run_id
     assert record["reset_seed"] == episode_seed(loaded.cfg.seed, 2, 0)   # the strip `train` logs
@@ -105,14 +105,14 @@ def test_rollout_replays_the_greedy_episode_with_the_envs_rewards(trained, rolle
 
 
 def _tiles_of(strip: np.ndarray, n: int, th: int, tw: int) -> list[np.ndarray]:
-    from dpnlab.rollout import STRIP_GAP
+    from dpnlab.commands.rollout import STRIP_GAP
     assert strip.shape[1] == n * tw + (n - 1) * STRIP_GAP and strip.shape[0] > th
     top = strip.shape[0] - th
     return [strip[top:, k * (tw + STRIP_GAP):k * (tw + STRIP_GAP) + tw] for k in range(n)]
 
 
 def test_strip_shows_each_frame_with_its_env_reward(rolled, loaded):
-    from dpnlab.rollout import annotate, frame_label
+    from dpnlab.commands.rollout import annotate, frame_label
     record = json.loads((rolled.out / "rollout.json").read_text())
     _, renders, rewards = replay(loaded.cfg, record["reset_seed"], record["actions"])
     tiles = [annotate(f, frame_label(k, rewards[k - 1] if k else None)) for k, f in enumerate(renders)]
@@ -128,7 +128,7 @@ def test_strip_shows_each_frame_with_its_env_reward(rolled, loaded):
 def test_the_strip_train_logs_is_its_greedy_episode_each_frame_labelled_with_its_step(trained, rolled, loaded):
     """``rollout.png`` of the finished run: the greedy episode ``dpnlab rollout`` replays (same
     reset seed), every frame labelled ``t=<step>``."""
-    from dpnlab.figures import annotate
+    from dpnlab.pictures.strips import annotate
     record = json.loads((rolled.out / "rollout.json").read_text())
     _, renders, _ = replay(loaded.cfg, record["reset_seed"], record["actions"])
     tiles = [annotate(f, f"t={k}") for k, f in enumerate(renders)]
@@ -138,7 +138,7 @@ def test_the_strip_train_logs_is_its_greedy_episode_each_frame_labelled_with_its
 
 
 def test_a_long_episode_strip_keeps_12_frames_spread_evenly_labelled_with_their_steps(tmp_path):
-    from dpnlab.figures import annotate, save_strip
+    from dpnlab.pictures.strips import annotate, save_strip
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, (84, 84, 1), dtype=np.uint8) for _ in range(31)]   # the reacher: T=30
     strip = np.asarray(Image.open(save_strip(frames, tmp_path / "s.png", "title")).convert("RGB"))
@@ -150,7 +150,7 @@ def test_a_long_episode_strip_keeps_12_frames_spread_evenly_labelled_with_their_
 
 
 def test_gif_has_one_frame_per_step_each_labelled(rolled, loaded):
-    from dpnlab.rollout import annotate, frame_label
+    from dpnlab.commands.rollout import annotate, frame_label
     record = json.loads((rolled.out / "rollout.json").read_text())
     _, renders, rewards = replay(loaded.cfg, record["reset_seed"], record["actions"])
     gif = Image.open(rolled.out / "rollout.gif")
@@ -201,7 +201,7 @@ def test_gradcam_images_have_the_observations_size(gradcammed):
 
 def two_observations(cfg) -> list[np.ndarray]:
     """The start pose and the arm after ten large turns of joint 0 (action 0: Δ = −0.0875)."""
-    from dpnlab.loop import make_env
+    from dpnlab.seed_run import make_env
     env = make_env(cfg)
     first, _ = env.reset(seed=0)
     obs = first
@@ -213,7 +213,7 @@ def two_observations(cfg) -> list[np.ndarray]:
 
 
 def test_gradcam_content_depends_on_the_input_and_the_action(loaded):
-    from dpnlab.rollout import gradcam_maps
+    from dpnlab.commands.rollout import gradcam_maps
     net = loaded.agent.net
     a, b = two_observations(loaded.cfg)
     action = loaded.agent.act(a, greedy=True)
@@ -233,7 +233,7 @@ def test_gradcam_imports_no_torchvision_leftover():
     """The stub that stands in for torchvision while pytorch_grad_cam imports is gone after."""
     import sys
 
-    from dpnlab.rollout import import_gradcam
+    from dpnlab.commands.rollout import import_gradcam
     GradCAM, Target, show = import_gradcam()
     assert callable(GradCAM) and callable(Target) and callable(show)
     tv = sys.modules.get("torchvision")
@@ -258,7 +258,7 @@ def snapshot(root: Path) -> dict[str, tuple[int, int]]:
     ("gradcam", ["run=EMPTY_DIR"], "checkpoint.pt"),
 ])
 def test_bad_input_is_one_line_exit_2_nothing_written(trained, tmp_path, monkeypatch, capsys, command, args, needle):
-    from dpnlab import rollout
+    from dpnlab.commands import rollout
     (tmp_path / "broken.pt").write_bytes(b"not a checkpoint at all")
     (tmp_path / "empty").mkdir()
     subst = {"RUN_DIR": str(trained.run_dir), "CORRUPT": str(tmp_path / "broken.pt"),
@@ -332,7 +332,7 @@ def _hand_gradcam(net, obs, action: int, rectified: bool = True) -> np.ndarray:
 def test_gradcam_map_is_the_hand_computed_one_on_the_rectified_maps():
     """Grad-CAM's A^k are the last conv layer's rectified maps: the map of a tiny net equals the
     one computed by hand from ReLU(conv(x)), and not the one from the pre-activations."""
-    from dpnlab.gradcam import cam_layer, gradcam_maps
+    from dpnlab.pictures.gradcam import cam_layer, gradcam_maps
     net = _TinyNet.make()
     assert cam_layer(net) is net.features[1]
     obs = np.random.default_rng(0).integers(0, 256, size=(6, 6, 1), dtype=np.uint8)
@@ -353,7 +353,7 @@ def test_gradcam_map_is_the_hand_computed_one_on_the_rectified_maps():
 def test_group_dir_names_its_seed_dirs(tmp_path, monkeypatch, capsys, command):
     """``run=<group dir>`` (a ``seeds=[...]`` job: group.json, seed<s>/ per seed) is one line
     naming the seed dirs it holds, exit 2, nothing written."""
-    from dpnlab import rollout
+    from dpnlab.commands import rollout
     group = tmp_path / "g"
     for s in (2, 10):
         (group / f"seed{s}").mkdir(parents=True)

@@ -1,4 +1,4 @@
-"""Seeds trained together (dpnlab/stacked.py): each seed must learn as it would alone.
+"""Seeds trained together (dpnlab/seeds/stacked.py): each seed must learn as it would alone.
 
 The reference is the single-seed path, :meth:`dpnlab.agents.dqn.Agent.update`: the same
 data, the same initial weights and generators, one UpdatePNetwork, the same parameters
@@ -19,9 +19,9 @@ from dpnlab.agents import agent_class, dqn
 from dpnlab.config import validate
 from dpnlab.memory import Memory
 from dpnlab.nets import ImageNet
-from dpnlab.stacked import StackedAgents
-from dpnlab.stacked_forward import StackedForward
-from dpnlab.stacked_optim import StackedOptimizer
+from dpnlab.seeds.stacked import StackedAgents
+from dpnlab.seeds.stacked_forward import StackedForward
+from dpnlab.seeds.stacked_optim import StackedOptimizer
 
 SMALL_OBS = (36, 36, 1)     # as tests/test_agents.py: the smallest image the Nature torso takes
 N_ACTIONS = 6

@@ -122,7 +122,7 @@ def test_tags_git_commit_and_overrides(single_run):
 
 
 def test_artifacts_hydra_config_and_checkpoint(client, single_run, ws, tmp_path):
-    from dpnlab.loop import read_checkpoint
+    from dpnlab.seed_run import read_checkpoint
 
     rid = single_run.info.run_id
     uri = single_run.info.artifact_uri

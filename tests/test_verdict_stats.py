@@ -1,10 +1,10 @@
-"""The statistics of a claim's verdict (:mod:`dpnlab.verdict_stats`) and the rules' error rates.
+"""The statistics of a claim's verdict (:mod:`dpnlab.reporting.verdict_stats`) and the rules' error rates.
 
 First hand-checkable values and agreement with scipy's own implementations (Holm on
 [0.01, 0.04, 0.03], P(A>B) of [1, 2, 3] against [0, 0, 0], Welch's test and the t interval).
 Then the rules on simulated seeds, through the functions the rules call
-(:func:`dpnlab.claim_rules.judge`, :func:`~dpnlab.claim_rules.outcome`,
-:func:`~dpnlab.claim_rules._scan_verdict`) on plain rows: how often pure noise reads as a
+(:func:`dpnlab.reporting.claim_rules.judge`, :func:`~dpnlab.reporting.claim_rules.outcome`,
+:func:`~dpnlab.reporting.claim_rules._scan_verdict`) on plain rows: how often pure noise reads as a
 decided verdict at 5 seeds, and the power at a stated effect. The simulations use a fixed
 generator, so the rates are the same numbers on every run; the bounds allow for the Monte-Carlo
 error of a rate estimated from N draws (3 standard errors: 3·sqrt(0.05·0.95/N)).
@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from dpnlab import claim_rules
-from dpnlab.claim_rules import MIN_SEEDS, judge, outcome
-from dpnlab.verdict_stats import ALPHA, contrast, decide, difference, holm, mean_interval, poi
+from dpnlab.reporting import claim_rules
+from dpnlab.reporting.claim_rules import MIN_SEEDS, judge, outcome
+from dpnlab.reporting.verdict_stats import ALPHA, contrast, decide, difference, holm, mean_interval, poi
 
 
 def test_holm_by_hand():

@@ -12,7 +12,7 @@ note: "fig11_tshirt: Table 3 as printed (U=30, 80 demos + 120 samples), 5 seeds 
 threads: 1
 tracking:
   experiment: fig11_tshirt
-seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.group)
+seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
   launcher:
     n_jobs: 2

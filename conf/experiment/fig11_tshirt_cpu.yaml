@@ -14,7 +14,7 @@ learn:
   epochs: 10
 tracking:
   experiment: fig11_tshirt_cpu
-seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.group)
+seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
   launcher:
     n_jobs: 2

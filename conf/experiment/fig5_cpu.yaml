@@ -15,7 +15,7 @@ learn:
   epochs: 3
 tracking:
   experiment: fig5_cpu
-seeds: [0, 1]   # trained together in one process per job (dpnlab.group)
+seeds: [0, 1]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
   launcher:
     n_jobs: 2

@@ -11,7 +11,7 @@ task:
   n_dof: 15
 tracking:
   experiment: fig5_cpu_15dof
-seeds: [0, 1]   # trained together in one process per job (dpnlab.group)
+seeds: [0, 1]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
   sweeper:
     params:

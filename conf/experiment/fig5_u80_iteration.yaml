@@ -17,7 +17,7 @@ task:
   n_dof: 5
 tracking:
   experiment: fig5_u80_iteration
-seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.group)
+seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
   launcher:
     n_jobs: 2

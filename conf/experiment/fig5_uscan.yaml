@@ -34,7 +34,7 @@ task:
   n_dof: 5
 tracking:
   experiment: fig5_uscan
-seeds: [0, 1]   # trained together in one process per job (dpnlab.group)
+seeds: [0, 1]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
   launcher:
     n_jobs: 2

@@ -5,7 +5,7 @@ defaults:
   - override /task: reacher
 tracking:
   experiment: fig6_eta
-seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.group)
+seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
   sweeper:
     params:

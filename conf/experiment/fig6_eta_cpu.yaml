@@ -3,7 +3,7 @@
 #   dpnlab sweep experiment=fig6_eta_cpu
 # Scaled down from `fig6_eta` in budget only: 900 samples (6 iterations; paper: 2400) and
 # U = 3 (paper: 80). Kept: the paper's η = 0.01, 0.1, 0.5, 1.5, 3, 10, 20, both DPN and
-# Dueling DPN, 5 seeds a line (trained together in one process per job, dpnlab.group).
+# Dueling DPN, 5 seeds a line (trained together in one process per job, dpnlab.seeds.group).
 # One job at a time with one torch thread: 14 jobs of 5 seeds (measured wall time in the
 # experiment log, docs/experiment-log.md).
 defaults:

@@ -6,7 +6,7 @@ defaults:
 iterations: 15
 tracking:
   experiment: fig7_bellman
-seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # trained together in one process per job (dpnlab.group)
+seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
   sweeper:
     params:

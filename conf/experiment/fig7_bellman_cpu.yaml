@@ -13,7 +13,7 @@ learn:
   epochs: 3
 tracking:
   experiment: fig7_bellman_cpu
-seeds: [0, 1]   # trained together in one process per job (dpnlab.group)
+seeds: [0, 1]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
   launcher:
     n_jobs: 2

@@ -14,7 +14,7 @@ defaults:
   - override /task: handkerchief
 tracking:
   experiment: fig9_handkerchief
-seeds: [0, 1, 2]   # trained together in one process per job (dpnlab.group)
+seeds: [0, 1, 2]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
   sweeper:
     params:

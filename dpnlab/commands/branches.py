@@ -1,7 +1,7 @@
 """``dpnlab branches <source>``: the branch table — what each variant did from the same checkpoint.
 
 Every run tagged ``dpnlab.branch_of=<source>`` (``dpnlab train branch=...``:
-:mod:`dpnlab.commands.branch`) is one row: its variant (the params that differ from the
+:mod:`dpnlab.jobs.branch`) is one row: its variant (the params that differ from the
 source's, bookkeeping keys left out: :data:`NOT_VARIANT`), and from its per-target-update
 diagnostics (:mod:`dpnlab.diagnostics`) how fast its preferences grew, its last-epoch loss at
 its first and last target update, the epochs it ran and whether it diverged. Beside the
@@ -29,11 +29,12 @@ from pathlib import Path
 
 import pandas as pd
 
-from dpnlab import console, runs
-from dpnlab.commands.branch import BRANCH_ITERATION, BRANCH_OF, BRANCH_SAMPLES
+from dpnlab import console
 from dpnlab.config import Config, ConfigError, key_values, to_flat_params
 from dpnlab.diagnostics import PREFIX
-from dpnlab.tracking import default_uri, open_store, runs_root
+from dpnlab.jobs.branch import BRANCH_ITERATION, BRANCH_OF, BRANCH_SAMPLES
+from dpnlab.store import lookup
+from dpnlab.store.tracking import default_uri, open_store, runs_root
 
 KNOWN = ("tracking.uri", "out")
 #: params that say where, how long and with which bookkeeping a run ran: never a variant
@@ -50,7 +51,7 @@ def _source(target: str, uri: str | None) -> tuple[str, str]:
     """(run id, store URI) of the source named by its run id, its run dir or a file in it."""
     path = Path(target)
     if path.exists():
-        job = (path if path.is_dir() else path.parent) / runs.JOB
+        job = (path if path.is_dir() else path.parent) / lookup.JOB
         try:
             meta = json.loads(job.read_text())
             run_id = meta["run_id"]
@@ -164,7 +165,7 @@ def main(argv: list[str]) -> int:
                               "dpnlab branches <source> [tracking.uri=...] [out=DIR]")
         opts = dict(key_values([a for a in argv if "=" in a], KNOWN, "branches"))
         source_id, uri = _source(positional[0], opts.get("tracking.uri"))
-        runs.check_store(uri, source_id, key="branches")
+        lookup.check_store(uri, source_id, key="branches")
         table = branch_table(open_store(uri), source_id)
         if not len(table):
             raise ConfigError(f"branches: no run in {uri} is tagged {BRANCH_OF}={source_id} "

@@ -2,12 +2,12 @@
 
 Takes the arguments of ``dpnlab report`` (``report.experiment``, ``report.sweep``,
 ``report.filter``, ``report.by``, ``report.out``, ``tracking.uri``; no selection = every run of
-the store), summarises the runs per experiment and group (:func:`dpnlab.report_data.summarize`),
-applies the rules of :mod:`dpnlab.claims` and writes ``claims.md`` and ``claims.csv`` into
+the store), summarises the runs per experiment and group (:func:`dpnlab.reporting.aggregate.summarize`),
+applies the rules of :mod:`dpnlab.reporting.claims` and writes ``claims.md`` and ``claims.csv`` into
 ``report.out`` (default ``runs/claims/<timestamp>/``), ``claims_readme.md``, the README's
-table, and the runs used (``runs.csv``, ``metrics.csv.gz``: :mod:`dpnlab.archive`), so that
+table, and the runs used (``runs.csv``, ``metrics.csv.gz``: :mod:`dpnlab.store.archive`), so that
 ``dpnlab import`` of that folder into an empty store gives the same verdicts anywhere. The
-rules are data and pure functions (:mod:`dpnlab.claims`); the files' text is here.
+rules are data and pure functions (:mod:`dpnlab.reporting.claims`); the files' text is here.
 Bad input: one line, exit 2, nothing written.
 """
 
@@ -19,10 +19,13 @@ from pathlib import Path
 
 import pandas as pd
 
-from dpnlab import archive, claim_rules, claims, console, report
+from dpnlab import console
+from dpnlab.commands import report
 from dpnlab.config import ConfigError
-from dpnlab.report_data import FINAL_K, GROUP, claim_summary
-from dpnlab.tracking import runs_root
+from dpnlab.reporting import claim_rules, claims
+from dpnlab.reporting.aggregate import FINAL_K, GROUP, claim_summary
+from dpnlab.store import archive
+from dpnlab.store.tracking import runs_root
 
 
 def _out_dir(out: str | None) -> Path:

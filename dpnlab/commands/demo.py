@@ -7,12 +7,12 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from dpnlab import demos
-from dpnlab.commands.common import JobState, fail
-from dpnlab.commands.guard import discard_own_dir
 from dpnlab.config import ConfigError, validate
 from dpnlab.demos import DemoError
 from dpnlab.envs import make_env
-from dpnlab.tracking import runs_root
+from dpnlab.jobs.ending import discard_own_dir
+from dpnlab.jobs.job_info import JobState, fail
+from dpnlab.store.tracking import runs_root
 
 
 def demo_entry(dcfg: DictConfig) -> None:

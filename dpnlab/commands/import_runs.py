@@ -1,8 +1,8 @@
 """``dpnlab import DIR... [tracking.uri=URI]``: the runs a report archived (``runs.csv``,
-``metrics.csv.gz``: :mod:`dpnlab.archive`) loaded into a store, so that ``dpnlab report``,
+``metrics.csv.gz``: :mod:`dpnlab.store.archive`) loaded into a store, so that ``dpnlab report``,
 ``dpnlab claims`` and the MLflow UI work again on a machine that never trained them (a fresh
 clone, a colleague's laptop). Importing is idempotent and order-independent: each run is kept
-once, as its best copy (identity and order: :mod:`dpnlab.archive`). Bad input (a damaged
+once, as its best copy (identity and order: :mod:`dpnlab.store.archive`). Bad input (a damaged
 archive, a store that is no MLflow store): one line, exit 2, and the store left as it was.
 """
 
@@ -12,9 +12,10 @@ import sqlite3
 import sys
 from pathlib import Path
 
-from dpnlab import archive, console
+from dpnlab import console
 from dpnlab.config import ConfigError
-from dpnlab.tracking import resolve_uri, sqlite_path
+from dpnlab.store import archive
+from dpnlab.store.tracking import resolve_uri, sqlite_path
 
 USAGE = "dpnlab import DIR [DIR ...] [tracking.uri=URI]   (folders written by dpnlab report)"
 

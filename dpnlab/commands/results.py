@@ -5,10 +5,10 @@ Why: the results were assembled by hand from stores that no longer exist (claims
 spliced from several, dated snapshot folders); what a reader sees could not be traced to data
 in the repository. This command starts from an empty temporary store, imports every folder of
 ``root`` that holds a report's archive (``runs.csv``, ``metrics.csv.gz``:
-:func:`dpnlab.archive.import_dirs`), regenerates each one's report into that folder (the
+:func:`dpnlab.store.archive.import_dirs`), regenerates each one's report into that folder (the
 functions ``dpnlab report report.experiment=<preset> report.out=<folder>`` runs), the claims
 into ``root/claims/`` (``dpnlab claims``: claims.csv, claims.md), the results page
-``root/README.md`` (:mod:`dpnlab.results_page`) and the block between the results markers of
+``root/README.md`` (:mod:`dpnlab.reporting.results_page`) and the block between the results markers of
 ``readme`` (``readme=none`` leaves it). The page's change-log compares the committed claims
 table (:func:`old_claims`) with the new one.
 
@@ -30,10 +30,12 @@ from pathlib import Path
 
 import pandas as pd
 
-from dpnlab import archive, report, results_page
 from dpnlab.commands import claims as claims_cmd
+from dpnlab.commands import report
 from dpnlab.config import ConfigError
-from dpnlab.report_data import summarize
+from dpnlab.reporting import results_page
+from dpnlab.reporting.aggregate import summarize
+from dpnlab.store import archive
 
 USAGE = "dpnlab results [root=docs/results] [readme=README.md | readme=none] [since=<git revision>]"
 CLAIMS = "claims"                          # root's folder of the claims (never a preset)

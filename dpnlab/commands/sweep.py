@@ -3,7 +3,7 @@
 The Hydra callback :class:`SweepSummary` (named in ``conf/config.yaml``) makes the sweep one
 unit in MLflow: a parent run created before the first job (its overrides as params), whose id
 every job's run carries as ``mlflow.parentRunId`` (read from ``<sweep dir>/parent.json`` by
-:func:`dpnlab.commands.common.hydra_tags`, so jobs in other processes find it). At the end it
+:func:`dpnlab.jobs.job_info.hydra_tags`, so jobs in other processes find it). At the end it
 prints the table of job statuses, whatever the launcher, and ends the parent with that table.
 """
 
@@ -22,8 +22,8 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from dpnlab import console
-from dpnlab.commands.common import JOB, PARENT, SUMMARY, read_parent
-from dpnlab.tracking import Tracker, git_commit
+from dpnlab.jobs.job_info import JOB, PARENT, SUMMARY, read_parent
+from dpnlab.store.tracking import Tracker, git_commit
 
 log = logging.getLogger("dpnlab")
 

@@ -2,10 +2,10 @@
 MLflow, resumable.
 
 :func:`train_entry` is the Hydra job function; :func:`_job` resolves ``resume=``
-(:mod:`dpnlab.commands.resume`) or ``branch=`` (:mod:`dpnlab.commands.branch`), checks this
+(:mod:`dpnlab.jobs.resume`) or ``branch=`` (:mod:`dpnlab.jobs.branch`), checks this
 machine (:mod:`dpnlab.preflight`) and trains: one run (:func:`train`) or a group
-(:func:`dpnlab.commands.group_job.train_group`), both through the one train path
-:func:`dpnlab.commands.phases.train_members`.
+(:func:`dpnlab.jobs.group_job.train_group`), both through the one train path
+:func:`dpnlab.jobs.tracked_run.train_members`.
 """
 
 from __future__ import annotations
@@ -19,10 +19,10 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from dpnlab import console
-from dpnlab.commands.branch import resolve_branch
-from dpnlab.commands.common import SUMMARY, JobState, explicit_overrides, fail, hydra_tags, output_dir
-from dpnlab.commands.group_job import group_result, group_summary, resolve_group_resume, train_group
-from dpnlab.commands.guard import (
+from dpnlab.config import Config, ConfigError, validate
+from dpnlab.errors import DemoError, Diverged, NoSpace
+from dpnlab.jobs.branch import resolve_branch
+from dpnlab.jobs.ending import (
     RunBusy,
     discard_own_dir,
     handlers_installed,
@@ -31,12 +31,12 @@ from dpnlab.commands.guard import (
     run_dir_lock,
     signal_handlers,
 )
-from dpnlab.commands.phases import train_members, write_summary
-from dpnlab.commands.resume import resolve_resume
-from dpnlab.config import Config, ConfigError, validate
-from dpnlab.errors import DemoError, Diverged, NoSpace
+from dpnlab.jobs.group_job import group_result, group_summary, resolve_group_resume, train_group
+from dpnlab.jobs.job_info import SUMMARY, JobState, explicit_overrides, fail, hydra_tags, output_dir
+from dpnlab.jobs.resume import resolve_resume
+from dpnlab.jobs.tracked_run import train_members, write_summary
 from dpnlab.preflight import check_environment
-from dpnlab.tracking import open_store, resolve_uri
+from dpnlab.store.tracking import open_store, resolve_uri
 from dpnlab.tune import JobResult  # a dict whose float() is the objective (hydra-optuna-sweeper)
 
 log = logging.getLogger("dpnlab")
@@ -47,11 +47,11 @@ def train(cfg: Config, out_dir: Path | None = None, resume_state: dict | None = 
           branch_state: dict | None = None) -> dict[str, Any]:
     """One run of Algorithm 1 (or 2 with init=demo), tracked in MLflow. Returns the summary.
 
-    With ``resume_state`` (a checkpoint from :func:`dpnlab.loop.read_checkpoint`) the run
+    With ``resume_state`` (a checkpoint from :func:`dpnlab.seed_run.read_checkpoint`) the run
     continues where the checkpoint left it, in the same MLflow run and the same output dir:
     params are not logged again, and metrics of iterations the store missed (a kill between
     the checkpoint and the metric write) are logged from the checkpoint's history.
-    With ``branch_state`` (:func:`dpnlab.commands.branch.resolve_branch`) a new run in its own
+    With ``branch_state`` (:func:`dpnlab.jobs.branch.resolve_branch`) a new run in its own
     dir starts from that checkpoint's state. The output dir is locked (:func:`run_dir_lock`)
     while the run is alive.
     """

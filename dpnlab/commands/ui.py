@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import sys
 
-from dpnlab.tracking import default_uri, open_store, runs_root, sqlite_path
+from dpnlab.store.tracking import default_uri, open_store, runs_root, sqlite_path
 
 
 def ui(argv: list[str]) -> int:

@@ -14,7 +14,7 @@ autocast runs on the tensor cores of the GPUs that support it (Ampere and later;
 here either). So ``auto`` means: bf16 on CUDA with bf16 support, fp32 everywhere else (a CPU
 with AMX-BF16 included, and MPS): ``bf16`` must be asked for on a CPU, and is refused without
 native bf16. Master weights, optimiser state and the teaching-signal arithmetic stay fp32
-in every case (:mod:`dpnlab.stacked`).
+in every case (:mod:`dpnlab.seeds.stacked`).
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ STACKS = ("auto", "off", "vmap", "grouped")
 
 def resolve_stack(name: str, device: torch.device, precision: str) -> str:
     """``learn.stack``: how a group's UpdatePNetwork runs — ``off`` (seed after seed, each
-    agent's own update) or stacked (:mod:`dpnlab.stacked`, ``vmap`` or ``grouped``).
+    agent's own update) or stacked (:mod:`dpnlab.seeds.stacked`, ``vmap`` or ``grouped``).
 
     ``auto`` follows what was measured. On this 2-core CPU (DDPN, |D|=450, U=1, S=3, 1 thread,
     alternating) the vmapped stacked update took 2.1× the time of three single updates: stacking

@@ -1,18 +1,18 @@
 """Algorithm 1 for S seeds of one configuration at once (``seeds=[...]``; one seed is S = 1).
 
-A :class:`Group` holds S :class:`dpnlab.loop.Run` objects — each seed keeps its own env,
+A :class:`Group` holds S :class:`dpnlab.seed_run.Run` objects — each seed keeps its own env,
 memory D, agent (nets, optimiser state, RNG streams), counters and, in ``dpnlab train``, its
 own MLflow run and checkpoint — and advances them together, one iteration at a time:
 
-* the S envs step in lockstep (:class:`dpnlab.seed_envs.SeedEnvs`: in-process, or one worker
+* the S envs step in lockstep (:class:`dpnlab.seeds.envs.SeedEnvs`: in-process, or one worker
   process per env for the slow cloth tasks), each agent acting on its own observation;
-* every UpdatePNetwork runs for all seeds in one stacked pass (:class:`dpnlab.stacked.StackedAgents`)
+* every UpdatePNetwork runs for all seeds in one stacked pass (:class:`dpnlab.seeds.stacked.StackedAgents`)
   when the agents allow it (DQN/DPN families under Algorithm 1's schedules) and ``learn.stack``
   asks for it (``auto``: on CUDA and for bf16; on a CPU in fp32 seed by seed, which measured
-  faster: :func:`dpnlab.precision.resolve_stack`), else seed by seed — on a CPU with two or
+  faster: :func:`dpnlab.seeds.precision.resolve_stack`), else seed by seed — on a CPU with two or
   more threads given to the job, ``learn.parallel_seeds`` seeds at once, each in a thread of
-  its own with one torch thread (:class:`dpnlab.seed_threads.SeedThreads`; one thread per update
-  does more work per core than two: :func:`dpnlab.precision.resolve_parallel`).
+  its own with one torch thread (:class:`dpnlab.seeds.threads.SeedThreads`; one thread per update
+  does more work per core than two: :func:`dpnlab.seeds.precision.resolve_parallel`).
 
 Each seed sees exactly what it would see alone: the same episode seeds
 (:func:`dpnlab.envs.episode_seed` of its own seed), the same order of its RNG draws, the same
@@ -41,16 +41,16 @@ from dpnlab.config import Config
 from dpnlab.envs import episode_seed, make_env
 from dpnlab.memory import Batch, Memory
 from dpnlab.metrics import Diverged, episode_outcome
-from dpnlab.precision import resolve_parallel, resolve_stack
-from dpnlab.seed_envs import SeedEnvs, wants_processes
-from dpnlab.seed_threads import SeedThreads
-from dpnlab.stacked import StackedAgents, stackable
+from dpnlab.seeds.envs import SeedEnvs, wants_processes
+from dpnlab.seeds.precision import resolve_parallel, resolve_stack
+from dpnlab.seeds.stacked import StackedAgents, stackable
+from dpnlab.seeds.threads import SeedThreads
 
 log = logging.getLogger(__name__)
 
 
 class Run(Protocol):
-    """What the group needs of a seed: a :class:`dpnlab.loop.Run` (the loop sits above the group,
+    """What the group needs of a seed: a :class:`dpnlab.seed_run.Run` (the loop sits above the group,
     which knows a run only by this shape, so the two never import each other)."""
 
     cfg: Config
@@ -58,7 +58,7 @@ class Run(Protocol):
     env: gym.Env
     agent: Any                  # an agent of dpnlab.agents
     memory: Memory
-    state: Any                  # dpnlab.loop.LoopState
+    state: Any                  # dpnlab.seed_run.LoopState
     demo_batch: Batch | None
     init_loss: float
 

@@ -1,7 +1,7 @@
 """One optimiser for S seeds' stacked parameters, each seed stepping (or not) on its own.
 
 Its own module because it knows nothing of agents or networks: tensors with a leading seed
-dimension in, the same tensors stepped out. :mod:`dpnlab.stacked` imports each seed's torch
+dimension in, the same tensors stepped out. :mod:`dpnlab.seeds.stacked` imports each seed's torch
 optimiser state into it and writes it back before a checkpoint; ``tests/test_stacked.py``
 checks it against torch's Adam and RMSprop seed by seed.
 """

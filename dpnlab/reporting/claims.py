@@ -3,8 +3,8 @@
 A claim is one row of :data:`CLAIMS`: which figure, the lines it compares (``a`` against ``b``,
 each an (algo, init) pair, ``*`` = any), the summary statistic it is judged on (the paper's own
 metric for that figure), the rule, and the direction the paper reports. The rules
-(:mod:`dpnlab.claim_rules`) are pure functions on the report's summary DataFrame
-(:func:`dpnlab.report_data.claim_summary` with the experiment as a group key), so they are tested
+(:mod:`dpnlab.reporting.claim_rules`) are pure functions on the report's summary DataFrame
+(:func:`dpnlab.reporting.aggregate.claim_summary` with the experiment as a group key), so they are tested
 without MLflow; :mod:`dpnlab.commands.claims` reads the store and writes ``claims.md`` /
 ``claims.csv``.
 
@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import pandas as pd
 
-from dpnlab.claim_rules import (
+from dpnlab.reporting.aggregate import BELLMAN_ITERATIONS, FINAL_K, without_u
+from dpnlab.reporting.claim_rules import (
     CHANGES,
     CONTEXT,
     ETA_RANGE,
@@ -38,8 +39,7 @@ from dpnlab.claim_rules import (
     seeds_text,
     sides,
 )
-from dpnlab.report_data import BELLMAN_ITERATIONS, FINAL_K, without_u
-from dpnlab.verdict_stats import ALPHA
+from dpnlab.reporting.verdict_stats import ALPHA
 
 DPNS: tuple[Line, ...] = (("ddpn", "none"), ("dpn", "none"))
 DQNS: tuple[Line, ...] = (("dueling_dqn", "none"), ("dqn", "none"))

@@ -6,7 +6,7 @@ minibatches can go through the network *together*: the S copies of
 :class:`dpnlab.nets.ImageNet` are stacked with :func:`torch.func.stack_module_state` and run
 with :func:`torch.func.functional_call` under :func:`torch.vmap` over the seed dimension
 (``forward="vmap"``), or as grouped convolutions + batched matmuls (``forward="grouped"``).
-Both are :class:`dpnlab.stacked_forward.StackedForward`, measured by ``bench/bench_stacked.py``.
+Both are :class:`dpnlab.seeds.stacked_forward.StackedForward`, measured by ``bench/bench_stacked.py``.
 
 What stays per seed, so that each seed learns exactly as it would alone
 (``tests/test_stacked.py`` checks it against :meth:`dpnlab.agents.dqn.Agent.update`):
@@ -17,7 +17,7 @@ What stays per seed, so that each seed learns exactly as it would alone
   (``learn.loss_threshold``) and its divergence: a seed whose loss turns non-finite stops
   alone, the others go on.
 * Adam and RMSprop are elementwise, so one optimiser over the stacked tensors is S
-  optimisers; :class:`dpnlab.stacked_optim.StackedOptimizer` adds per-seed step counts and a
+  optimisers; :class:`dpnlab.seeds.stacked_optim.StackedOptimizer` adds per-seed step counts and a
   mask so that a seed that has stopped (early stop, divergence) is left untouched while the
   others step.
 
@@ -50,8 +50,8 @@ from dpnlab import targets
 from dpnlab.agents import dpn, dqn
 from dpnlab.memory import Batch, Memory
 from dpnlab.metrics import Diverged
-from dpnlab.stacked_forward import Params, StackedForward
-from dpnlab.stacked_optim import StackedOptimizer
+from dpnlab.seeds.stacked_forward import Params, StackedForward
+from dpnlab.seeds.stacked_optim import StackedOptimizer
 
 PRECISIONS = ("fp32", "bf16")
 SIGNAL_CHUNK = dqn.SIGNAL_CHUNK  # rows per seed per no-grad pass over D, as in the single-seed path

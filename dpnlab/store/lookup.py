@@ -1,8 +1,8 @@
 """A run, found from what a user names it by: an MLflow run id, its run dir or its checkpoint
 file; its checkpoint, and the config it was trained with.
 
-``resume=`` (:mod:`dpnlab.commands.resume`) and ``dpnlab rollout``/``gradcam``
-(:mod:`dpnlab.rollout`) both look runs up here, so the lookup and the config rebuilt from the
+``resume=`` (:mod:`dpnlab.jobs.resume`) and ``dpnlab rollout``/``gradcam``
+(:mod:`dpnlab.commands.rollout`) both look runs up here, so the lookup and the config rebuilt from the
 checkpoint are one code path. Messages name the key ``resume`` (the rollout commands rename it).
 """
 
@@ -15,8 +15,8 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from dpnlab.config import Config, ConfigError, validate
-from dpnlab.loop import CHECKPOINT, read_checkpoint  # noqa: F401  (CHECKPOINT: the run dir's file)
-from dpnlab.tracking import default_uri, open_store, sqlite_path
+from dpnlab.seed_run import CHECKPOINT, read_checkpoint  # noqa: F401  (CHECKPOINT: the run dir's file)
+from dpnlab.store.tracking import default_uri, open_store, sqlite_path
 
 # in a run's dir, written before its MLflow run is made and again with its id:
 # {"run_id" (null until the run exists), "tracking_uri", "runs_root", "config" (as a checkpoint holds it)}

@@ -1,7 +1,7 @@
 """Grad-CAM heat maps of the chosen actions (the paper's Fig. 12), on the net's last conv layer's
 rectified feature maps (:func:`cam_layer`).
 
-The maths half of ``dpnlab gradcam`` (the command lives in :mod:`dpnlab.rollout`): importing the
+The maths half of ``dpnlab gradcam`` (the command lives in :mod:`dpnlab.commands.rollout`): importing the
 ``grad-cam`` package without torchvision, the target that explains an action, the maps and their
 overlay on the observation.
 """

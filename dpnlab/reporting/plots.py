@@ -1,4 +1,4 @@
-"""The report's figures, from the two plain tables of :mod:`dpnlab.report_data` (never from MLflow).
+"""The report's figures, from the two plain tables of :mod:`dpnlab.reporting.aggregate` (never from MLflow).
 
 Only FINISHED runs are drawn (averaged over seeds, aligned on the iteration index); divergent
 runs are marked on ``eta.png``. A curve's point that averages fewer seeds than its line has
@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from dpnlab.report_data import (  # noqa: F401  (re-exported: the report's public aggregation names)
+from dpnlab.reporting.aggregate import (  # noqa: F401  (re-exported: the report's public aggregation names)
     BELLMAN,
     BELLMAN_ITERATIONS,
     DEMO,

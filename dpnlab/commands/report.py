@@ -3,10 +3,10 @@
 MLflow's UI shows runs one by one; what it cannot do is aggregate seeds with interval
 estimates. This command selects runs (``report.experiment``, ``report.sweep``,
 ``report.filter``, ANDed), loads them once into two DataFrames (:func:`load`), and hands only
-those to :mod:`dpnlab.report_figures`, so aggregation and drawing are testable without a
+those to :mod:`dpnlab.reporting.plots`, so aggregation and drawing are testable without a
 store. Output: ``curves.png``, ``eta.png``, ``bellman.png``, ``epochs.png``, ``summary.csv``,
 ``summary.md``, and the runs they were drawn from (``runs.csv``, ``metrics.csv.gz``:
-:mod:`dpnlab.archive`, which ``dpnlab import`` loads into another store) in ``report.out``
+:mod:`dpnlab.store.archive`, which ``dpnlab import`` loads into another store) in ``report.out``
 (default ``runs/reports/<timestamp>/``), also logged as artifacts of a run of its own in the
 experiment ``reports``. Bad arguments, a missing store or an empty
 selection are one line on stderr, exit code 2, and nothing written.
@@ -21,12 +21,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from dpnlab import archive, console, report_data
+from dpnlab import console
 from dpnlab.config import ConfigError, ReportConfig, key_values
-from dpnlab.report_data import METRIC_KEYS, summarize
-from dpnlab.report_figures import FIGURES, notes
-from dpnlab.runs import read_parent
-from dpnlab.tracking import Tracker, default_uri, git_commit, runs_root, sqlite_path
+from dpnlab.reporting import aggregate
+from dpnlab.reporting.aggregate import METRIC_KEYS, summarize
+from dpnlab.reporting.plots import FIGURES, notes
+from dpnlab.store import archive
+from dpnlab.store.lookup import read_parent
+from dpnlab.store.tracking import Tracker, default_uri, git_commit, runs_root, sqlite_path
 
 if TYPE_CHECKING:   # pandas, matplotlib, scipy, mlflow are imported once the arguments are good
     import pandas as pd
@@ -222,15 +224,15 @@ def split_by(runs: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
     """``report.by``: more group keys. Each run's values of ``keys`` (a param such as
     ``learn.gamma`` or ``task.zero_pose``, or ``note``) go into its ``variant``, so that runs of
     one algorithm that differ in them become separate groups, lines and rows (params that differ
-    inside a group join it anyway: :func:`dpnlab.report_data.prepare`)."""
+    inside a group join it anyway: :func:`dpnlab.reporting.aggregate.prepare`)."""
     return prepare(runs, keys)[0]
 
 
 def prepare(runs: pd.DataFrame, keys: list[str] | None = None,
             dedupe_keys: list[str] | None = None) -> tuple[pd.DataFrame, list[str]]:
-    """:func:`dpnlab.report_data.prepare` with a bad ``report.by`` key as a ConfigError."""
+    """:func:`dpnlab.reporting.aggregate.prepare` with a bad ``report.by`` key as a ConfigError."""
     try:
-        return report_data.prepare(runs, keys or [], dedupe_keys)
+        return aggregate.prepare(runs, keys or [], dedupe_keys)
     except ValueError as err:
         raise ConfigError(str(err)) from None
 

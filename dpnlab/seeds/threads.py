@@ -1,5 +1,5 @@
 """Seeds updated side by side: a small pool of threads with one torch thread each
-(``learn.parallel_seeds``, :func:`dpnlab.precision.resolve_parallel`; used by :mod:`dpnlab.group`).
+(``learn.parallel_seeds``, :func:`dpnlab.seeds.precision.resolve_parallel`; used by :mod:`dpnlab.seeds.group`).
 
 Why threads and not processes: a seed's agent, memory and optimiser live in the group's
 process, and torch releases the GIL inside its ops, so two updates on two threads use two cores

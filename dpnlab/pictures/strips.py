@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dpnlab.gradcam import to_rgb
+from dpnlab.pictures.gradcam import to_rgb
 
 GIF_MS = 400          # per frame: slow enough to read the reward on each
 STRIP_GAP = 4         # px of white between the strip's frames

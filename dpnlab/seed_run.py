@@ -27,11 +27,11 @@ from dpnlab.agents import agent_class
 from dpnlab.config import Config, ConfigError
 from dpnlab.envs import episode_seed, make_env, resolve_device  # noqa: F401  (re-exported: the run's env)
 from dpnlab.eval_set import evaluation_set
-from dpnlab.group import Group
 from dpnlab.memory import Memory
 from dpnlab.metrics import Diverged, check_divergence, iteration_metrics, outcome_metrics
-from dpnlab.precision import cpu_float_mode, resolve_precision, resolve_stack
-from dpnlab.stacked import stackable
+from dpnlab.seeds.group import Group
+from dpnlab.seeds.precision import cpu_float_mode, resolve_precision, resolve_stack
+from dpnlab.seeds.stacked import stackable
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +100,7 @@ class Run:
         self._group = None
 
     def _precision(self) -> str:
-        """``learn.precision`` for this run: bf16 needs the stacked update (dpnlab.stacked.stackable)."""
+        """``learn.precision`` for this run: bf16 needs the stacked update (dpnlab.seeds.stacked.stackable)."""
         wanted = self.cfg.learn.precision
         if stackable(self.agent, self.cfg):
             if wanted == "bf16":   # a contradiction between the keys is reported before the hardware is asked
@@ -114,10 +114,10 @@ class Run:
         return "fp32"
 
     # ------------------------------------------------------------------ Algorithms 1 and 2
-    # A run is a group of one seed (dpnlab.group): the same lockstep code trains S seeds.
+    # A run is a group of one seed (dpnlab.seeds.group): the same lockstep code trains S seeds.
     @property
     def group(self):
-        """This run alone as a :class:`dpnlab.group.Group` (made once: it holds the env stepper)."""
+        """This run alone as a :class:`dpnlab.seeds.group.Group` (made once: it holds the env stepper)."""
         if self._group is None:
             self._group = Group([self], precision=self.precision)
         return self._group
@@ -245,7 +245,7 @@ def keep_copy(path: Path, iteration: int) -> Path:
     ``path``, so the link keeps this iteration's inode. Made under a temp name and renamed
     (a re-made iteration after a resume replaces its file); where links are not supported,
     a copy under the temp name. A copy the disk ran out under raises as the checkpoint's
-    write does (:func:`dpnlab.commands.phases.save_checkpoint`)."""
+    write does (:func:`dpnlab.jobs.tracked_run.save_checkpoint`)."""
     kept = path.with_name(kept_name(iteration))
     tmp = path.with_name(f"tmpkeep{iteration}.pt.tmp")   # a kill's leftover: removed as the run starts
     tmp.unlink(missing_ok=True)

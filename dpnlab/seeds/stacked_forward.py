@@ -1,7 +1,7 @@
 """The forward pass of S stacked ImageNets at once: one seed dimension in front.
 
 Its own module because it is the one part of the stacked design that is about the *network*:
-:mod:`dpnlab.stacked` (the group's update: signals, losses, early stops, divergence) calls it,
+:mod:`dpnlab.seeds.stacked` (the group's update: signals, losses, early stops, divergence) calls it,
 and ``bench/bench_stacked.py`` measures its two modes side by side. The maths per seed is
 :class:`dpnlab.nets.ImageNet`'s; ``tests/test_stacked.py`` checks both modes against it.
 """

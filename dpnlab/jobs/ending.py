@@ -27,8 +27,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from types import FrameType
 
-from dpnlab import stops
 from dpnlab.errors import Diverged, NoSpace, RunBusy  # noqa: F401  (RunBusy: re-exported)
+from dpnlab.store import stops
 
 log = logging.getLogger("dpnlab")
 
@@ -62,7 +62,7 @@ _STORE_CODE = ("sqlalchemy.", "alembic.", "mlflow.store.", "mlflow.tracking.", "
 
 
 def _in_store(frame: FrameType | None) -> bool:
-    """Whether the interrupted code is inside a store call: a :func:`dpnlab.stops.store_call`,
+    """Whether the interrupted code is inside a store call: a :func:`dpnlab.store.stops.store_call`,
     or any frame of MLflow's store/sqlalchemy (a client call made outside the Tracker)."""
     if stops.in_store_call():
         return True
@@ -165,7 +165,7 @@ def handlers_installed() -> bool:
 @contextlib.contextmanager
 def signal_handlers() -> Iterator[None]:
     """Inside, SIGINT and SIGTERM raise :class:`Interrupted` in the main thread (no-op in other
-    threads), never inside a store call (held until it returns: :func:`dpnlab.stops.store_call`);
+    threads), never inside a store call (held until it returns: :func:`dpnlab.store.stops.store_call`);
     a second signal while the first is handled ends the process at once (exit 128 + signal).
     The previous handlers come back at the end (``main`` is also called in-process); nested
     (the job function inside ``main``), the outer one keeps them."""

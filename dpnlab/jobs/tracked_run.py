@@ -1,10 +1,10 @@
 """The phases of tracked runs — start, initialisation, iterations, artifacts — for S >= 1
 seeds trained together: a single run is a group of one (``dpnlab train``), ``seeds=[...]`` a
-group of S (:mod:`dpnlab.commands.group_job`). :func:`train_members` is the one train path.
+group of S (:mod:`dpnlab.jobs.group_job`). :func:`train_members` is the one train path.
 
-Each seed is a :class:`Member`: its :class:`dpnlab.loop.Run`, its MLflow run (a
-:class:`dpnlab.tracking.Tracker`), its output dir with its checkpoint, and its own guard
-(:func:`dpnlab.commands.guard.ended_run`), so every seed's MLflow run ends with its own true
+Each seed is a :class:`Member`: its :class:`dpnlab.seed_run.Run`, its MLflow run (a
+:class:`dpnlab.store.tracking.Tracker`), its output dir with its checkpoint, and its own guard
+(:func:`dpnlab.jobs.ending.ended_run`), so every seed's MLflow run ends with its own true
 status. A seed that diverges ends alone (FAILED, tagged ``diverged`` as a single run is) while
 the others go on; Ctrl-C/SIGTERM or an error ends every open one (KILLED/FAILED). The caller
 decides what a divergence means for the job: a single run's command raises it
@@ -28,15 +28,15 @@ import torch
 from omegaconf import OmegaConf
 
 from dpnlab import console
-from dpnlab.commands.common import JOB, SUMMARY, hydra_tags
-from dpnlab.commands.guard import Phase, deferred_signals, ended_run
 from dpnlab.config import Config, ConfigError, to_flat_params
 from dpnlab.errors import NoSpace, free_bytes, no_space_left
-from dpnlab.figures import run_title, save_strip
-from dpnlab.group import Group
-from dpnlab.loop import CHECKPOINT, Run
+from dpnlab.jobs.ending import Phase, deferred_signals, ended_run
+from dpnlab.jobs.job_info import JOB, SUMMARY, hydra_tags
 from dpnlab.metrics import Diverged
-from dpnlab.tracking import Tracker, git_commit, runs_root
+from dpnlab.pictures.strips import run_title, save_strip
+from dpnlab.seed_run import CHECKPOINT, Run
+from dpnlab.seeds.group import Group
+from dpnlab.store.tracking import Tracker, git_commit, runs_root
 
 log = logging.getLogger("dpnlab")
 BUDGET_TAG = "dpnlab.iterations"   # the run's budget I now: params.iterations stays what it started with
@@ -234,7 +234,7 @@ def _diverged(m: Member, err: Exception, cfg: Config) -> None:
 def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
     """A new MLflow run of ``cfg`` (the member's: params, tags, job.json, the iteration-0
     checkpoint), or the resumed one. Temp files a kill left in the dir are removed first. A
-    branch (``branch_tags`` in the state: :mod:`dpnlab.commands.branch`) loads its checkpoint
+    branch (``branch_tags`` in the state: :mod:`dpnlab.jobs.branch`) loads its checkpoint
     and is then a new run, tagged with its source."""
     run, tracker, state = m.run, m.tracker, m.resume_state
     branch = (state or {}).get("branch_tags")
@@ -276,7 +276,7 @@ def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
 
 
 def _write_job(m: Member, cfg: Config, run_id: str | None) -> None:
-    """``job.json`` (:data:`dpnlab.runs.JOB`), written whole or not at all (by rename)."""
+    """``job.json`` (:data:`dpnlab.store.lookup.JOB`), written whole or not at all (by rename)."""
     job = {"run_id": run_id, "tracking_uri": m.tracker.uri, "runs_root": str(m.run.root),
            "config": OmegaConf.to_container(OmegaConf.structured(cfg))}
     part = m.out_dir / f".{JOB}.part"
@@ -290,7 +290,7 @@ SPACE_MARGIN = 8 * 2**20   # left free beside a checkpoint: the store's next wri
 
 def checkpoint_bytes(run: Run) -> int:
     """About the bytes of the run's next checkpoint: its nets' and optimisers' tensors and the
-    transitions in D (what :meth:`dpnlab.loop.Run.state_dict` saves, without copying it)."""
+    transitions in D (what :meth:`dpnlab.seed_run.Run.state_dict` saves, without copying it)."""
     def size(x) -> int:
         if isinstance(x, torch.Tensor):
             return x.nelement() * x.element_size()
@@ -314,7 +314,7 @@ def need_space(path: Path, need: int) -> None:
 
 
 def save_checkpoint(m: Member) -> None:
-    """The member's checkpoint, atomically (:meth:`dpnlab.loop.Run.save_checkpoint`), on a disk
+    """The member's checkpoint, atomically (:meth:`dpnlab.seed_run.Run.save_checkpoint`), on a disk
     that has the room (checked first, so a full disk leaves the last checkpoint whole and room
     for the store to record the run's end); a write the disk ran out under is :class:`NoSpace`."""
     path, need = m.out_dir / CHECKPOINT, checkpoint_bytes(m.run)

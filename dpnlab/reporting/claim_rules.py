@@ -1,11 +1,11 @@
-"""The rules that give a claim of :mod:`dpnlab.claims` its verdict, and the claim's shape.
+"""The rules that give a claim of :mod:`dpnlab.reporting.claims` its verdict, and the claim's shape.
 
 Each rule is a pure function of one *context* of the claims' summary DataFrame
-(:func:`dpnlab.report_data.claim_summary`: one row per line, with each ended seed's score of
+(:func:`dpnlab.reporting.aggregate.claim_summary`: one row per line, with each ended seed's score of
 every statistic, ``<stat>_values``, and whether it diverged) and a :class:`Claim`; it returns a
 :class:`Result`, or ``None`` when the context holds no pair it can judge. Kept apart from the
 table of claims so that the paper's claims read as data and the rules are tested on hand-made
-summaries (``tests/test_claims.py``); the statistics are :mod:`dpnlab.verdict_stats`.
+summaries (``tests/test_claims.py``); the statistics are :mod:`dpnlab.reporting.verdict_stats`.
 
 Every rule can say "does not hold": a verdict is one of :data:`VERDICTS`, computed twice: with
 the diverged seeds scored (the verdict) and on the finished seeds alone (``survivors``, beside).
@@ -21,7 +21,16 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-from dpnlab.verdict_stats import ALPHA, Difference, contrast, decide, difference, holm, mean_interval, relation
+from dpnlab.reporting.verdict_stats import (
+    ALPHA,
+    Difference,
+    contrast,
+    decide,
+    difference,
+    holm,
+    mean_interval,
+    relation,
+)
 
 Line = tuple[str, str]                                 # (algo, init); "*" matches any
 CONTEXT = ("experiment", "task", "n_dof", "variant")   # one budget of one experiment
@@ -181,7 +190,7 @@ class Pair:
 
 def judge(pairs: list[tuple], stat: str, scored: bool = True, with_u: bool = False) -> list[Pair]:
     """``pairs``: (a row, b row[, where]); each pair's difference, the testable ones (both lines
-    with :data:`MIN_SEEDS` values) decided together (:func:`dpnlab.verdict_stats.decide`)."""
+    with :data:`MIN_SEEDS` values) decided together (:func:`dpnlab.reporting.verdict_stats.decide`)."""
     diffs, tested, status = [], [], []
     for ra, rb, *_ in pairs:
         a, b = values(ra, stat, scored), values(rb, stat, scored)

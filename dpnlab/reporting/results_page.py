@@ -22,9 +22,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from dpnlab import report_data, verdict_stats
-from dpnlab.claim_rules import label
-from dpnlab.report_figures import notes
+from dpnlab.reporting import aggregate, verdict_stats
+from dpnlab.reporting.claim_rules import label
+from dpnlab.reporting.plots import notes
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 CHANGES_BEGIN, CHANGES_END = "<!-- changes:begin -->", "<!-- changes:end -->"
@@ -36,7 +36,7 @@ REPORT_ARGS: dict[str, tuple[str, ...]] = {
 }
 
 #: the statistic a section's per-seed table shows: (title, the summary's columns prefix)
-STATS = {"final_train": f"final train reward (mean of the last {report_data.FINAL_K} iterations)",
+STATS = {"final_train": f"final train reward (mean of the last {aggregate.FINAL_K} iterations)",
          "train_auc": "train reward, area under the curve over samples / its span",
          "bellman_fixed_norm": "Eq. 18 on the fixed evaluation set / mean |V|, iterations 1–15"}
 
@@ -130,11 +130,11 @@ def _per_seed(r: dict, stat: str) -> str:
 
 def seed_table(built: Rebuilt, stat: str) -> str:
     """One row per line: seeds ended of runs, the claims' per-seed scores of ``stat``
-    (:func:`dpnlab.report_data.claim_summary`: the very numbers the verdicts are computed on),
+    (:func:`dpnlab.reporting.aggregate.claim_summary`: the very numbers the verdicts are computed on),
     their mean and the t interval of the mean."""
     runs = built.runs if "variant" in built.runs else built.runs.assign(variant="")
-    keys = [k for k in report_data.GROUP if k in runs.columns]
-    summary = report_data.claim_summary(runs, built.metrics, keys)
+    keys = [k for k in aggregate.GROUP if k in runs.columns]
+    summary = aggregate.claim_summary(runs, built.metrics, keys)
     title = STATS[stat]
     several = {k: summary[k].nunique(dropna=True) > 1 for k in ("n_dof", "eta") if k in summary}
     rows = []
@@ -147,7 +147,7 @@ def seed_table(built: Rebuilt, stat: str) -> str:
         if s.get("variant"):
             name += f" [{s['variant']}]"
         counted = int(s["runs"]) - int(s["duplicate"])
-        others = ", ".join(f"{int(s[k])} {k}" for k in report_data.STATES if k != "duplicate" and s[k])
+        others = ", ".join(f"{int(s[k])} {k}" for k in aggregate.STATES if k != "duplicate" and s[k])
         seeds = f"{int(s['seeds'])} finished of {counted}" + (f" ({others})" if others else "")
         vals = verdict_stats.finite(s.get(f"{stat}_values") or ())
         lo, hi = verdict_stats.mean_interval(vals)

@@ -65,7 +65,7 @@ from mlflow.entities import RunStatus
 from mlflow.exceptions import MlflowException
 
 from dpnlab.config import ConfigError
-from dpnlab.tracking import Tracker, open_store, resolve_uri
+from dpnlab.store.tracking import Tracker, open_store, resolve_uri
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -142,7 +142,7 @@ def _copy(identity: str, info: dict, params: dict, tags: dict, metrics: Iterable
 
 # ---------------------------------------------------------------------------------- writing
 def run_table(runs: pd.DataFrame) -> pd.DataFrame:
-    """The archive's columns of a report's runs table (what :func:`dpnlab.report.load` read
+    """The archive's columns of a report's runs table (what :func:`dpnlab.commands.report.load` read
     from the store; derived columns such as ``state`` or ``variant`` are recomputed on import),
     paths made :func:`portable`, times as integer ms."""
     import pandas as pd

@@ -1,7 +1,7 @@
 """A group job (``seeds=[...]``): its files, its seeds' configs, its resume.
 
-The training itself is :func:`dpnlab.commands.phases.train_members` over the seeds (one
-:class:`dpnlab.group.Group`), the path a single run takes too; this module lays the job out
+The training itself is :func:`dpnlab.jobs.tracked_run.train_members` over the seeds (one
+:class:`dpnlab.seeds.group.Group`), the path a single run takes too; this module lays the job out
 on disk — ``group.json``, one ``seed<s>/`` per seed with what a single run's dir holds, the
 job's ``summary.json`` for the sweep table — and turns ``resume=<group dir>`` into each unfinished seed's checkpoint.
 """
@@ -19,15 +19,15 @@ from typing import Any
 
 import numpy as np
 
-from dpnlab.commands.common import JOB, SUMMARY, output_dir
-from dpnlab.commands.guard import LOCK, run_dir_lock
-from dpnlab.commands.phases import train_members, write_summary
-from dpnlab.commands.resume import resolve_resume
 from dpnlab.config import Config, ConfigError
 from dpnlab.errors import NoSpace
-from dpnlab.loop import CHECKPOINT
-from dpnlab.runs import find_run
-from dpnlab.tracking import Tracker, open_store, store_call
+from dpnlab.jobs.ending import LOCK, run_dir_lock
+from dpnlab.jobs.job_info import JOB, SUMMARY, output_dir
+from dpnlab.jobs.resume import resolve_resume
+from dpnlab.jobs.tracked_run import train_members, write_summary
+from dpnlab.seed_run import CHECKPOINT
+from dpnlab.store.lookup import find_run
+from dpnlab.store.tracking import Tracker, open_store, store_call
 
 GROUP = "group.json"   # in a group job's dir: {"group", "seeds", "dirs"}; each seed's run lives in seed<s>/
 
@@ -42,7 +42,7 @@ def seed_config(cfg: Config, seed: int) -> Config:
 
 def train_group(cfg: Config, out_dir: Path | None = None,
                 resume_states: dict[int, dict] | None = None) -> list[dict[str, Any]]:
-    """``seeds=[...]``: the seeds trained together (:class:`dpnlab.group.Group`), each its own run.
+    """``seeds=[...]``: the seeds trained together (:class:`dpnlab.seeds.group.Group`), each its own run.
 
     Layout: ``<job dir>/group.json`` and one ``<job dir>/seed<s>/`` per seed holding what a
     single run's dir holds (checkpoint.pt, job.json, summary.json, rollout.png). The MLflow runs
@@ -83,7 +83,7 @@ def _discard_unstarted(out_dir: Path, meta: dict, new_group: bool) -> None:
     """The job stopped before some seeds had a run (bad input found by the job, a stop during
     start-up): their ``seed<s>/`` dirs hold nothing but the lock file; remove them, and a
     ``group.json`` this job wrote when no seed of it was started, as a single run leaves
-    nothing (its Hydra dir then goes too: :func:`dpnlab.commands.guard.discard_own_dir`)."""
+    nothing (its Hydra dir then goes too: :func:`dpnlab.jobs.ending.discard_own_dir`)."""
     for d in meta["dirs"]:
         seed_dir = out_dir / d
         if seed_dir.is_dir() and {p.name for p in seed_dir.iterdir()} <= {LOCK}:

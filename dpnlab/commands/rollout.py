@@ -3,7 +3,7 @@ paper's Figs. 4, 8, 10) and Grad-CAM heat maps of the chosen actions (Fig. 12).
 
 ``dpnlab rollout run=<MLflow run id | run dir | checkpoint file>`` and ``dpnlab gradcam
 run=...`` (:func:`main`, :func:`gradcam_main`) load the checkpoint the way ``resume=`` does
-(:mod:`dpnlab.runs`: the same lookup, the same config rebuilt from the checkpoint), build only
+(:mod:`dpnlab.store.lookup`: the same lookup, the same config rebuilt from the checkpoint), build only
 the env and the agent (no memory, no demonstrations: nothing else is needed to act, and
 ``init=demo`` runs would otherwise record demos again), play one greedy episode and write the
 pictures under ``<run dir>/rollout/``. The same files are logged as artifacts of the run's
@@ -28,11 +28,20 @@ from pathlib import Path
 
 import numpy as np
 
-from dpnlab import runs
 from dpnlab.agents import agent_class
 from dpnlab.config import Config, ConfigError, key_values
 from dpnlab.envs import episode_seed, make_env, resolve_device
-from dpnlab.figures import (  # noqa: F401  (the pictures' names, reached from here by the tests and callers)
+from dpnlab.pictures.gradcam import (  # noqa: F401  (import_gradcam: the tests reach it from here)
+    DEFAULT_TARGET,
+    TARGETS,
+    InputError,
+    cam_layer,
+    gradcam_maps,
+    import_gradcam,
+    last_conv,
+    overlay,
+)
+from dpnlab.pictures.strips import (  # noqa: F401  (the pictures' names, reached from here by the tests and callers)
     GIF_MS,
     STRIP_GAP,
     annotate,
@@ -44,19 +53,10 @@ from dpnlab.figures import (  # noqa: F401  (the pictures' names, reached from h
     strip_image,
     strip_steps,
 )
-from dpnlab.gradcam import (  # noqa: F401  (import_gradcam: the tests reach it from here)
-    DEFAULT_TARGET,
-    TARGETS,
-    InputError,
-    cam_layer,
-    gradcam_maps,
-    import_gradcam,
-    last_conv,
-    overlay,
-)
-from dpnlab.precision import cpu_float_mode
 from dpnlab.preflight import writable_target
-from dpnlab.tracking import Tracker, default_uri, sqlite_path
+from dpnlab.seeds.precision import cpu_float_mode
+from dpnlab.store import lookup
+from dpnlab.store.tracking import Tracker, default_uri, sqlite_path
 
 # the keys (key=value) each command takes
 KEYS = ("run", "tracking.uri", "seed", "out", "frames", "threads", "device")
@@ -97,7 +97,7 @@ class Loaded:
 
 def load_run(target: str, uri: str | None = None) -> Loaded:
     """The checkpoint named by ``target`` (MLflow run id, run dir or checkpoint file) and the
-    config it was trained with, through :func:`dpnlab.runs.load` (so the lookup and the config
+    config it was trained with, through :func:`dpnlab.store.lookup.load` (so the lookup and the config
     rebuild are the ones ``resume=`` uses, not a copy of them).
 
     The tracking URI, unless given: the one the run was logged to (``job.json`` in its dir, else
@@ -107,7 +107,7 @@ def load_run(target: str, uri: str | None = None) -> Loaded:
 
     _refuse_group(Path(target))
     try:
-        cfg, state = runs.load(target, uri)
+        cfg, state = lookup.load(target, uri)
     except ConfigError as err:   # its messages name the key `resume`: here it is `run`
         msg = str(err)
         raise InputError("run:" + msg.removeprefix("resume:") if msg.startswith("resume:") else msg) from None
@@ -149,7 +149,7 @@ def _refuse_group(path: Path) -> None:
 
 
 def build_agent(cfg: Config, state: dict):
-    """The checkpoint's agent, with its weights, and nothing else of :class:`dpnlab.loop.Run`."""
+    """The checkpoint's agent, with its weights, and nothing else of :class:`dpnlab.seed_run.Run`."""
     import torch
 
     torch.set_num_threads(cfg.threads)
@@ -284,7 +284,7 @@ def _gradcam(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path
     maps = gradcam_maps(agent.net, ep.observations, ep.actions, target)
     blank = int((maps.max(axis=(1, 2)) <= 0).sum())
     if blank:
-        hint = " (try target=margin: see dpnlab.rollout.ActionMargin)" if target == "action" else ""
+        hint = " (try target=margin: see dpnlab.commands.rollout.ActionMargin)" if target == "action" else ""
         print(f"dpnlab: warning: the Grad-CAM map is zero everywhere on {blank} of {len(maps)} steps: "
               f"no positive evidence for the chosen action{hint}", file=sys.stderr)
     overlays = [overlay(o, m) for o, m in zip(ep.observations, maps)]

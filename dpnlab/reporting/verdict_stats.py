@@ -14,7 +14,7 @@ into pure noise a third of the time (2 seeds) or a tenth (3 seeds). A comparison
 - shown with it: Welch's 95 % interval of the difference (the same t, so it excludes 0 exactly
   when the uncorrected test rejects) and the probability of improvement P(A > B), rliable's
   effect size: the Mann-Whitney U statistic / (n·m), ties ½. rliable itself does not install
-  here (``dpnlab.report_data``).
+  here (``dpnlab.reporting.aggregate``).
 
 The t quantiles and tails come from ``scipy.special`` (``stdtrit``, ``stdtr``): ``scipy.stats.t``
 gives the same numbers (the tests check it) at ten times the cost, and the rules' calibration

@@ -11,8 +11,8 @@ from pathlib import Path
 
 from hydra.core.hydra_config import HydraConfig
 
-from dpnlab.runs import JOB, PARENT, read_parent  # noqa: F401  (the run dir's and the sweep dir's files)
-from dpnlab.tracking import runs_root
+from dpnlab.store.lookup import JOB, PARENT, read_parent  # noqa: F401  (the run dir's and the sweep dir's files)
+from dpnlab.store.tracking import runs_root
 
 SUMMARY = "summary.json"   # a job's result, in its output dir (read by the sweep table)
 

@@ -1,21 +1,21 @@
 """``resume=``: the checkpoint a run continues from and the config it continues with.
 
 The lookup (MLflow run id, run dir, checkpoint file) and the config rebuilt from the
-checkpoint are :mod:`dpnlab.runs`' (``dpnlab rollout`` uses the same); here is what a resume
+checkpoint are :mod:`dpnlab.store.lookup`' (``dpnlab rollout`` uses the same); here is what a resume
 adds: which keys may change, and a command line that contradicts the checkpoint is an error.
-A group's resume (``resume=<group dir>``) is :func:`dpnlab.commands.group_job.resolve_group_resume`,
+A group's resume (``resume=<group dir>``) is :func:`dpnlab.jobs.group_job.resolve_group_resume`,
 one :func:`resolve_resume` per seed. A run stopped between the making of its MLflow run and its
-first checkpoint resumes from its start (:func:`dpnlab.runs.read_state`), in that MLflow run.
+first checkpoint resumes from its start (:func:`dpnlab.store.lookup.read_state`), in that MLflow run.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from dpnlab import runs
 from dpnlab.config import Config, ConfigError, to_flat_params
 from dpnlab.preflight import probe_server
-from dpnlab.tracking import default_uri
+from dpnlab.store import lookup
+from dpnlab.store.tracking import default_uri
 
 # may change on resume; the rest is the checkpoint's
 RESUMABLE = {"resume", "iterations", "device", "threads", "flush_denormal", "learn.stack", "learn.parallel_seeds",
@@ -27,8 +27,8 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
     the config to continue with: the checkpoint's own, except for :data:`RESUMABLE` keys.
     A key given on the command line that contradicts the checkpoint is an error (``seeds``, and
     with ``group`` ``seed``, are the group's: :func:`resolve_group_resume`)."""
-    state = runs.read_state(runs.locate(str(cfg.resume), cfg.tracking.uri))
-    old = runs.saved_config(state)
+    state = lookup.read_state(lookup.locate(str(cfg.resume), cfg.tracking.uri))
+    old = lookup.saved_config(state)
     now_flat, old_flat = to_flat_params(cfg), to_flat_params(old)
     if not group and cfg.seeds and any(item.lstrip("+~").split("=", 1)[0] == "seeds" for item in explicit):
         raise ConfigError(f"resume: seeds={list(cfg.seeds)} contradicts the checkpoint, one run of seed={old.seed} "
@@ -52,7 +52,7 @@ def resolve_resume(cfg: Config, explicit: list[str], group: bool = False) -> tup
                 raise ConfigError(f"resume: {preset} contradicts the checkpoint ({key}={value}, the checkpoint's "
                                   f"{old_flat.get(key)}): a resumed run keeps its own config; drop {preset}")
     if not old.tracking.uri:   # a checkpoint from before the URI was recorded: the job's own file has it
-        old.tracking.uri = runs.job_uri(state) or old.tracking.uri
+        old.tracking.uri = lookup.job_uri(state) or old.tracking.uri
     _check_store(old.tracking.uri or default_uri(), state)
     given = {item.split("=", 1)[0] for item in explicit}
     for key in sorted((RESUMABLE - {"resume"}) & given):   # a checkpoint without a newer key has its default
@@ -69,7 +69,7 @@ def _check_store(uri: str, state: dict) -> None:
     if uri.startswith(("http://", "https://")):
         probe_server(uri)
     if state.get("start") and not state.get("run_id"):
-        runs.check_store(uri, None)
-        state["run_id"] = runs.find_run(uri, Path(state["path"]).parent)
+        lookup.check_store(uri, None)
+        state["run_id"] = lookup.find_run(uri, Path(state["path"]).parent)
         return
-    runs.check_store(uri, state.get("run_id"))
+    lookup.check_store(uri, state.get("run_id"))

@@ -18,9 +18,9 @@ from pathlib import Path
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
-from dpnlab import runs
 from dpnlab.config import BRANCH_FIXED, TASK_META_KEYS, Config, ConfigError, to_flat_params, validate
-from dpnlab.tracking import default_uri
+from dpnlab.store import lookup
+from dpnlab.store.tracking import default_uri
 
 BRANCH_OF = "dpnlab.branch_of"                # the source's MLflow run id
 BRANCH_ITERATION = "dpnlab.branch_iteration"  # the source's completed iterations at the checkpoint
@@ -49,7 +49,7 @@ def resolve_branch(cfg: Config, explicit: list[str]) -> tuple[Config, dict]:
         if given:
             raise ConfigError(f"{key}: cannot be given with branch=: {BRANCH_FIXED[key]}")
     try:
-        old, state = runs.load(str(cfg.branch), cfg.tracking.uri)
+        old, state = lookup.load(str(cfg.branch), cfg.tracking.uri)
     except ConfigError as err:   # runs' messages name the key `resume`: here it is `branch`
         raise ConfigError("branch:" + str(err).removeprefix("resume:")) from None
     where = state["path"]
@@ -75,7 +75,7 @@ def resolve_branch(cfg: Config, explicit: list[str]) -> tuple[Config, dict]:
         raise ConfigError(f"branch: checkpoint {where} names no MLflow run (its source)")
     if "tracking.uri" not in leaves:   # the source's store: it must hold the source
         new.tracking.uri = new.tracking.uri or default_uri()
-        runs.check_store(new.tracking.uri, state["run_id"], key="branch")
+        lookup.check_store(new.tracking.uri, state["run_id"], key="branch")
     state["branch_tags"] = {BRANCH_OF: state["run_id"], BRANCH_ITERATION: str(done),
                             BRANCH_SAMPLES: str(int(state["loop"]["samples"])),
                             BRANCH_SOURCE: str(Path(where).resolve()), "dpnlab.kind": KIND}

@@ -3,12 +3,12 @@
 A stop (SIGINT/SIGTERM) must never be raised inside a store call: an exception thrown into
 sqlalchemy mid-write leaves its connection holding sqlite's lock (kept alive by the
 traceback), and every later write of the process then gets "database is locked" for minutes.
-dpnlab.commands.guard holds a signal that lands inside :func:`store_call` and
+dpnlab.jobs.ending holds a signal that lands inside :func:`store_call` and
 delivers it through ``STORE["deliver"]`` when the outermost call has returned; once a stop is
 under way (``stop_by``) a busy store is retried until that deadline only.
 
-Below :mod:`dpnlab.tracking` (which wraps every store call in :func:`store_call`) and
-:mod:`dpnlab.commands.guard` (whose handlers hold and deliver the stop); it imports nothing,
+Below :mod:`dpnlab.store.tracking` (which wraps every store call in :func:`store_call`) and
+:mod:`dpnlab.jobs.ending` (whose handlers hold and deliver the stop); it imports nothing,
 so the CLI installs its handlers without loading MLflow.
 """
 

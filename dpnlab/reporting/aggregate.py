@@ -2,9 +2,9 @@
 
 ``runs``: one row per MLflow run (``run_id``, ``state``, the columns of :data:`BASE`, ``seed``,
 ``note``, ``params.<key>``, optionally ``end_time``); ``metrics``: the long table of metric
-histories (``run_id, key, step, value``). :mod:`dpnlab.report` builds both from the store;
+histories (``run_id, key, step, value``). :mod:`dpnlab.commands.report` builds both from the store;
 tests build them by hand. :func:`prepare` groups and dedupes the runs, :func:`summarize` makes
-one row per group; :mod:`dpnlab.report_figures` and :mod:`dpnlab.claims` read the result.
+one row per group; :mod:`dpnlab.reporting.plots` and :mod:`dpnlab.reporting.claims` read the result.
 
 - **Groups** (:func:`prepare`): task, n_dof, algo, init, η, and ``variant``: every config
   param whose value differs between runs of one (task, n_dof, algo, init, η) — budgets
@@ -54,7 +54,7 @@ BELLMAN_FIXED, BELLMAN_FIXED_NORM = "bellman_error_fixed", "bellman_error_fixed_
 PER_UPDATE = "update/"   # dpnlab.diagnostics.PREFIX: steps are target update indices
 UPDATE_KEYS = ("update/out_min", "update/out_max", "update/loss_last", "update/bellman_error_fixed_norm")
 METRIC_KEYS = (TRAIN, EVAL, BELLMAN, BELLMAN_FIXED, BELLMAN_FIXED_NORM, DEMO, *OUTCOME_METRICS,
-               *UPDATE_KEYS)   # what dpnlab.report loads
+               *UPDATE_KEYS)   # what dpnlab.commands.report loads
 BELLMAN_ITERATIONS = 15                               # Fig. 7 and the summary's bellman_mean
 FINAL_K = 3             # "final": mean of the last 3 iterations (reacher: 450 samples around the paper's ≈ 2000)
 SEED_STATS = {          # the claims' per-seed statistics -> whether a higher value is better
