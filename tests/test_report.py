@@ -312,11 +312,12 @@ def test_curves_align_on_the_iteration_and_flag_points_with_fewer_seeds():
 
 def test_groups_split_on_every_param_that_differs_and_say_so():
     """(b) Runs of one algo × init × η with different budgets are separate groups (variant),
-    with a warning naming the keys; seed/threads/tracking params and a param an older run
-    lacks do not split."""
+    with a warning naming the keys; seed/threads/tracking/keep_checkpoints params and a param an
+    older run lacks do not split."""
     from dpnlab.reporting.aggregate import prepare
     p = lambda it, u, threads, zp: {"params.iterations": it, "params.learn.epochs": u, "params.threads": threads,
-                                    "params.tracking.uri": f"sqlite:///{threads}", "params.task.zero_pose": zp}
+                                    "params.tracking.uri": f"sqlite:///{threads}", "params.task.zero_pose": zp,
+                                    "params.keep_checkpoints": str(threads == "2")}
     rows = [{"run_id": "a", **p("16", "3", "1", "+y")}, {"run_id": "b", "seed": 1.0, **p("16", "3", "2", None)},
             {"run_id": "c", **p("6", "10", "1", "+y")}, {"run_id": "d", "algo": "dqn", **p("16", "3", "1", "+y")}]
     values = dict(zip("abcd", (-1.0, -0.5, 0.0, -2.0)))

@@ -49,8 +49,8 @@ from dpnlab.seeds.threads import SeedThreads
 log = logging.getLogger(__name__)
 
 
-class Run(Protocol):
-    """What the group needs of a seed: a :class:`dpnlab.seed_run.Run` (the loop sits above the group,
+class SeedRunShape(Protocol):
+    """What the group needs of a seed: a :class:`dpnlab.seed_run.Run` (the seed run sits above the group,
     which knows a run only by this shape, so the two never import each other)."""
 
     cfg: Config
@@ -78,7 +78,7 @@ def new_timers() -> dict:
 class Group:
     """S runs of one configuration (different seeds) advanced together."""
 
-    def __init__(self, runs: Sequence[Run], precision: str = "fp32", processes: bool | None = None):
+    def __init__(self, runs: Sequence[SeedRunShape], precision: str = "fp32", processes: bool | None = None):
         self.runs = list(runs)
         self.S = len(self.runs)
         self.cfg = self.runs[0].cfg               # what the seeds share (their own cfg differs in seed only)
