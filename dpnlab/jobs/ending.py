@@ -28,7 +28,7 @@ from pathlib import Path
 from types import FrameType
 
 from dpnlab.errors import Diverged, NoSpace, RunBusy  # noqa: F401  (RunBusy: re-exported)
-from dpnlab.store import stops
+from dpnlab.store import held_stops
 
 log = logging.getLogger("dpnlab")
 
@@ -62,9 +62,9 @@ _STORE_CODE = ("sqlalchemy.", "alembic.", "mlflow.store.", "mlflow.tracking.", "
 
 
 def _in_store(frame: FrameType | None) -> bool:
-    """Whether the interrupted code is inside a store call: a :func:`dpnlab.store.stops.store_call`,
+    """Whether the interrupted code is inside a store call: a :func:`dpnlab.store.held_stops.store_call`,
     or any frame of MLflow's store/sqlalchemy (a client call made outside the Tracker)."""
-    if stops.in_store_call():
+    if held_stops.in_store_call():
         return True
     while frame is not None:
         if frame.f_globals.get("__name__", "").startswith(_STORE_CODE):
@@ -77,11 +77,11 @@ def _handler(signum: int, frame: FrameType | None) -> None:
     if _STATE["stopping"]:             # a second signal: the stop under way may be waiting on a busy store
         _exit_now(signum)
     _STATE["stopping"] = signum
-    stops.STORE["stop_by"] = time.monotonic() + STOP_SECONDS
+    held_stops.STORE["stop_by"] = time.monotonic() + STOP_SECONDS
     if _STATE["deferring"] or _in_store(frame):
         _STATE["pending"] = signum     # delivered when the store call / the run's ending is over
-        stops.STORE["held"] = True
-        if not _STATE["deferring"] and not stops.in_store_call():
+        held_stops.STORE["held"] = True
+        if not _STATE["deferring"] and not held_stops.in_store_call():
             signal.setitimer(signal.ITIMER_REAL, 0.02)   # MLflow code outside a store_call: poll for its end
         return
     raise Interrupted(signum)
@@ -99,10 +99,10 @@ def _poll(signum: int, frame: FrameType | None) -> None:
 
 def _deliver() -> None:
     """Raise the held stop (called at a safe point: no store call open, no run being ended)."""
-    if _STATE["deferring"] or stops.in_store_call():
+    if _STATE["deferring"] or held_stops.in_store_call():
         return
     signum, _STATE["pending"] = _STATE["pending"], 0
-    stops.STORE["held"] = False
+    held_stops.STORE["held"] = False
     if signum:
         raise Interrupted(signum)
 
@@ -155,7 +155,7 @@ class _Watch:
 
 def _reset() -> None:
     _STATE.update(pending=0, stopping=0)
-    stops.STORE.update(held=False, stop_by=None)
+    held_stops.STORE.update(held=False, stop_by=None)
 
 
 def handlers_installed() -> bool:
@@ -165,7 +165,7 @@ def handlers_installed() -> bool:
 @contextlib.contextmanager
 def signal_handlers() -> Iterator[None]:
     """Inside, SIGINT and SIGTERM raise :class:`Interrupted` in the main thread (no-op in other
-    threads), never inside a store call (held until it returns: :func:`dpnlab.store.stops.store_call`);
+    threads), never inside a store call (held until it returns: :func:`dpnlab.store.held_stops.store_call`);
     a second signal while the first is handled ends the process at once (exit 128 + signal).
     The previous handlers come back at the end (``main`` is also called in-process); nested
     (the job function inside ``main``), the outer one keeps them."""
@@ -179,7 +179,7 @@ def signal_handlers() -> Iterator[None]:
     except ValueError:   # not the main thread (a launcher's worker thread): keep the defaults
         pass
     _reset()
-    stops.STORE["deliver"] = _deliver if old else None
+    held_stops.STORE["deliver"] = _deliver if old else None
     watch = _Watch() if old else None
     try:
         yield
@@ -189,7 +189,7 @@ def signal_handlers() -> Iterator[None]:
             signal.setitimer(signal.ITIMER_REAL, 0)
         for sig, handler in old.items():
             signal.signal(sig, handler)
-        stops.STORE["deliver"] = None
+        held_stops.STORE["deliver"] = None
         _reset()
 
 

@@ -64,8 +64,8 @@ SEED_STATS = {          # the claims' per-seed statistics -> whether a higher va
 BELLMAN_STATS = {"bellman": BELLMAN, "bellman_fixed": BELLMAN_FIXED, "bellman_fixed_norm": BELLMAN_FIXED_NORM}
 STATES = ("running", "failed", "killed", "diverged", "duplicate")   # counted in the summary
 # params that say where or how fast a run ran, not what it computed: never a group key
-NOT_CONFIG = ("seed", "seeds", "threads", "device", "resume", "note", "keep_checkpoints", "learn.stack", "learn.parallel_seeds",
-              "task.experiment")
+NOT_CONFIG = ("seed", "seeds", "threads", "device", "resume", "note", "keep_checkpoints", "learn.stack",
+              "learn.parallel_seeds", "task.experiment")
 NOT_CONFIG_PREFIXES = ("tracking.", "report.", "demo.")
 
 

@@ -27,7 +27,7 @@ from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
 from dpnlab.errors import ConfigError, NoSpace, no_space_left
-from dpnlab.store.stops import STORE, in_store_call, store_call  # noqa: F401  (re-exported)
+from dpnlab.store.held_stops import STORE, in_store_call, store_call  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
