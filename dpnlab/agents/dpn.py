@@ -7,7 +7,8 @@ Like PFRL's ``agents/dpp.py``, DPN is a small subclass of DQN. What changes:
 * the value read from the net: ``V = L_η P`` (Eq. 10), used by the Bellman error.
 
 The schedule (Algorithm 1's per-episode ``UpdatePNetwork`` over local memory D) is the
-config's ``learn.update_every``, shared with DQN.
+config's ``learn.update_every``, shared with DQN
+(:func:`dpnlab.agents.schedule.update_p_network`).
 """
 
 from __future__ import annotations

@@ -6,7 +6,9 @@ both here so that :class:`dpnlab.agents.dpn.Agent` can inherit them unchanged:
 * :meth:`Agent.learn_step` — one gradient step per env step on a minibatch of the global
   replay, target copy every ``algo.target_every`` env steps (classic DQN);
 * :meth:`Agent.update` — ``UpdatePNetwork(θ, θ⁻, D, N)`` of the paper's Algorithm 1:
-  N sub-problems, each U epochs over D against a fixed θ⁻, then θ⁻ ← θ.
+  N sub-problems, each U epochs over D against a fixed θ⁻, then θ⁻ ← θ. The schedule is
+  :func:`dpnlab.agents.schedule.update_p_network`, shared with the stacked seeds; this
+  agent's passes over D are :class:`SeedLearner`'s.
 
 The only thing DPN changes is :meth:`teaching_signal` (and the policy read from the net).
 """
@@ -22,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from dpnlab import diagnostics, targets
+from dpnlab.agents import schedule
 from dpnlab.memory import Batch, Memory
 from dpnlab.metrics import Diverged, backup_error
 from dpnlab.nets import ImageNet
@@ -191,45 +194,13 @@ class Agent:
     def update(self, memory: Memory, n_updates: int, precompute: bool = True) -> float:
         """UpdatePNetwork(θ, θ⁻, D, N) (Algorithm 1); returns the mean minibatch loss.
 
-        θ⁻ is fixed within a sub-problem, so the teaching signals for all of D are computed
-        once per target update (``precompute``): the same maths as recomputing them per
-        minibatch, at a fraction of the forward passes (see bench/bench_update.py).
+        ``precompute=False`` recomputes the signals per minibatch (the same numbers: a check).
+        A non-finite epoch loss raises :class:`Diverged` before θ⁻ ← θ.
         """
-        data = memory.all().to(self.device)    # D on the device for the whole update: one copy, not one per step
-        losses: list[torch.Tensor] = []
-        out_s = None   # θ⁻'s outputs on D's states, when known: θ's at the end of the last sub-problem
-        drop_last = self.learn.drop_last and len(data) > self.learn.batch_size
-        for _ in range(n_updates):
-            # θ⁻'s passes over D serve the signals and Eq. 18's backup alike (θ⁻ is fixed until the
-            # copy), and θ's pass at a sub-problem's end is the next θ⁻'s: 2 passes over D per target
-            # update instead of 4 (DPN), the same numbers (tests/test_agents.py)
-            out_next = self.outputs(data.next_obs, self.target)
-            y_all = self.teaching_signal(data, out_s, out_next) if precompute else None
-            first_epoch, epochs = None, 0
-            for _epoch in range(self.learn.epochs):
-                epochs += 1
-                # the shuffle from the run's CPU generator (same draws on every device), moved once per epoch
-                perm = torch.randperm(len(data), generator=self.gen).to(self.device)
-                epoch_losses = []
-                for idx in perm.split(self.learn.batch_size):
-                    if drop_last and len(idx) < self.learn.batch_size:
-                        continue   # learn.drop_last: no step on the short remainder (450 = 14·32 + 2)
-                    mb = data.index(idx)
-                    y = y_all[idx] if precompute else self.teaching_signal(mb)
-                    epoch_losses.append(self.descend(mb, y))
-                losses.extend(epoch_losses)
-                first_epoch = torch.stack(epoch_losses).mean() if first_epoch is None else first_epoch
-                threshold = self.learn.loss_threshold
-                if threshold > 0 and float(torch.stack(epoch_losses).mean()) < threshold:
-                    break
-            last_epoch = torch.stack(losses[-len(epoch_losses):]).mean()
-            sub_loss = float(last_epoch)  # one sync per sub-problem
-            if not math.isfinite(sub_loss):
-                raise Diverged(f"non-finite loss ({sub_loss}) in UpdatePNetwork")
-            out_s, extra = self.measured_outputs(data.obs)
-            stats = {"loss_first": first_epoch, "loss_last": last_epoch, "epochs": float(epochs)}
-            self.end_subproblem(data, out_s, out_next, stats, extra)
-        return float(torch.stack(losses).mean()) if losses else float("nan")
+        result = schedule.update_p_network(SeedLearner(self, memory, precompute), n_updates, self.learn)
+        if result.diverged:
+            raise result.diverged[0]
+        return result.losses[0]
 
     def initialise(self, memory: Memory, n_updates: int) -> float:
         """Algorithm 2's prior-policy initialisation: UpdatePNetwork on the demonstrations in D.
@@ -267,3 +238,36 @@ class Agent:
         self.env_steps, self.grad_steps = int(state["env_steps"]), int(state["grad_steps"])
         self.epsilon_offset = int(state.get("epsilon_offset", 0))
         self.target_updates = int(state.get("target_updates", 0))
+
+
+class SeedLearner:
+    """One agent as :func:`dpnlab.agents.schedule.update_p_network`'s learner (S = 1).
+
+    θ⁻ is fixed within a sub-problem, so the teaching signals for all of D are computed once
+    per target update (``precompute``): the same maths as recomputing them per minibatch, at a
+    fraction of the forward passes (bench/bench_update.py). θ⁻'s passes over D serve the
+    signals and Eq. 18's backup alike, and θ's pass at a sub-problem's end is the next θ⁻'s:
+    2 passes over D per target update instead of 4 (DPN), the same numbers (tests/test_agents.py).
+    """
+
+    def __init__(self, agent: Agent, memory: Memory, precompute: bool = True):
+        self.agent, self.precompute = agent, precompute
+        self.data = memory.all().to(agent.device)   # D on the device for the whole update: one copy
+        self.gens, self.device, self.size = [agent.gen], agent.device, len(self.data)
+        self.out_s: torch.Tensor | None = None      # θ⁻'s outputs on D's states, once known
+        self.out_next: torch.Tensor | None = None   # θ⁻'s outputs on D's next states
+        self.y: torch.Tensor | None = None
+
+    def signals(self, fresh) -> None:
+        a = self.agent
+        self.out_next = a.outputs(self.data.next_obs, a.target)
+        self.y = a.teaching_signal(self.data, self.out_s, self.out_next) if self.precompute else None
+
+    def step(self, idx: torch.Tensor, active) -> torch.Tensor:
+        mb = self.data.index(idx[0])
+        y = self.y[idx[0]] if self.precompute else self.agent.teaching_signal(mb)
+        return self.agent.descend(mb, y)[None]
+
+    def end_subproblem(self, s: int, stats: dict) -> None:
+        self.out_s, extra = self.agent.measured_outputs(self.data.obs)
+        self.agent.end_subproblem(self.data, self.out_s, self.out_next, stats, extra)
