@@ -127,6 +127,20 @@ def test_loss_threshold_stops_each_seed_alone():
     assert [len(e) for e in out.epoch_losses] == [2, 6]
 
 
+def test_drop_last_is_the_same_schedule_stacked():
+    """learn.drop_last comes with the shared schedule: 20 = 2·8 + 4, no step on the 4."""
+    cfg = make_cfg("algo=dpn", "learn.drop_last=true")
+    mems = [random_memory(20, 10 + s) for s in range(2)]
+    alone, together = agents(cfg, (0, 1)), agents(cfg, (0, 1))
+    start = [flat(a.net) for a in alone]
+    ref = [a.update(m, n_updates=2) for a, m in zip(alone, mems)]
+    out = StackedAgents(together).update(mems, n_updates=2)
+    for a, b, r, got, s0 in zip(alone, together, ref, out.losses, start):
+        assert b.grad_steps == a.grad_steps == 2 * 2 * 2
+        assert_same_learning(a.net, b.net, s0)
+        assert got == pytest.approx(r, rel=1e-5)
+
+
 # ------------------------------------------------------------------------------ isolation
 @pytest.mark.parametrize("forward", ["vmap", "grouped"])
 def test_changing_one_seeds_data_leaves_the_others_bit_identical(forward):

@@ -36,9 +36,7 @@ fp32).
 from __future__ import annotations
 
 import contextlib
-import math
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import torch
@@ -47,9 +45,8 @@ from torch import Tensor
 from torch.func import stack_module_state
 
 from dpnlab import targets
-from dpnlab.agents import dpn, dqn
+from dpnlab.agents import dpn, dqn, schedule
 from dpnlab.memory import Batch, Memory
-from dpnlab.metrics import Diverged
 from dpnlab.seeds.stacked_forward import Params, StackedForward
 from dpnlab.seeds.stacked_optim import StackedOptimizer
 
@@ -64,7 +61,8 @@ def stackable(agent: object, cfg: Config) -> bool:
     """Whether a seed's updates can run in the stacked pass: the plain DQN/DPN agents (the
     baselines' own ``update`` differs) under Algorithm 1's schedules (not DQN's per-step one)."""
     return (type(agent) in (dqn.Agent, dpn.Agent) and cfg.learn.update_every != "step"
-            and not cfg.learn.grad_clip and not cfg.learn.drop_last)   # both: the per-seed update only
+            and not cfg.learn.grad_clip      # StackedAgents._descend has no per-seed clip
+            and not cfg.learn.drop_last)     # runs with it stay per seed (stacked: the same to float tolerance)
 
 
 def stack_batches(batches: Sequence[Batch]) -> Batch:
@@ -83,15 +81,6 @@ def autocast(device: torch.device, precision: str) -> contextlib.AbstractContext
 
 
 # ----------------------------------------------------------------------------- the group
-@dataclass
-class StackedUpdate:
-    """What one stacked UpdatePNetwork returns, per seed."""
-
-    losses: list[float]                      # mean minibatch loss (as Agent.update returns), nan if none
-    epoch_losses: list[list[float]]          # mean loss of every epoch run, in order
-    diverged: dict[int, Diverged] = field(default_factory=dict)   # seeds stopped in this call
-
-
 class StackedAgents:
     """S agents (same class and config, different seeds) whose updates run stacked.
 
@@ -222,18 +211,13 @@ class StackedAgents:
         return per_seed.detach()
 
     # ---- Algorithm 1
-    def update(self, memories: Sequence[Memory | None], n_updates: int) -> StackedUpdate:
+    def update(self, memories: Sequence[Memory | None], n_updates: int) -> schedule.UpdateResult:
         """UpdatePNetwork(θ, θ⁻, D, N) for all seeds at once (``dqn.Agent.update`` per seed).
 
-        Per seed: N sub-problems, each U epochs of its own shuffles of its own D against its
-        fixed θ⁻ (signals computed once per sub-problem), stopping early when the epoch's mean
-        loss is under ``learn.loss_threshold``; then its Bellman error is logged and θ⁻ ← θ.
-        Each pass of the loop is one epoch for every seed still at work: a seed that stops a
-        sub-problem early just starts its next one (new signals for it alone), and a seed done
-        with all N (or diverged, or stopped) is masked while the others finish; a seed whose
-        memory is ``None`` sits this call out (its D may differ in size). Losses stay on
-        the device: read once per sub-problem (and per epoch only when a loss threshold is set,
-        as the single-seed path does).
+        The schedule is the single-seed path's, :func:`dpnlab.agents.schedule.update_p_network`
+        (per seed: its own shuffles, early stop and divergence); this group's stacked passes
+        are :class:`StackedLearner`'s. A seed whose memory is ``None`` sits this call out (its
+        D may differ in size), and a seed that diverged here is left out of every later call.
         """
         if len(memories) != self.S:
             raise ValueError(f"update: {len(memories)} memories for {self.S} seeds")
@@ -241,82 +225,44 @@ class StackedAgents:
         sizes = {len(m) for m in given}
         if len(sizes) != 1 or 0 in sizes:
             raise ValueError(f"update: every seed's D must hold the same number (>0) of transitions, got {sizes}")
-        n = sizes.pop()
         # a seed left out (None) is masked for the whole call; it carries another seed's D as padding
-        skip = {s for s, m in enumerate(memories) if m is None}
-        batches = [(m if m is not None else given[0]).all() for m in memories]
-        data = stack_batches(batches).to(self.device)
-        U, bs, thr = self.learn.epochs, self.learn.batch_size, float(self.learn.loss_threshold)
-        rows = torch.arange(self.S, device=self.device)[:, None]
-        active = [n_updates > 0 and s not in self.stopped and s not in skip for s in range(self.S)]
-        sub_done, epochs_done, steps = [0] * self.S, [0] * self.S, [0] * self.S
-        first_epoch: dict[int, Tensor] = {}   # each seed's current sub-problem's first epoch loss (diagnostics)
-        need_signal = list(active)
-        y_all = torch.zeros(self.S, n, device=self.device)
-        loss_sum = torch.zeros(self.S, device=self.device)
-        epoch_log: list[tuple[Tensor, list[bool]]] = []
-        result = StackedUpdate(losses=[math.nan] * self.S, epoch_losses=[[] for _ in range(self.S)])
-
-        while any(active):
-            if any(need_signal):
-                fresh = torch.tensor(need_signal, device=self.device)[:, None]
-                y_all = torch.where(fresh, self.teaching_signal(data), y_all)
-                need_signal = [False] * self.S
-            perm = torch.stack([torch.randperm(n, generator=a.gen) if active[s] else torch.arange(n)
-                                for s, a in enumerate(self.agents)]).to(self.device)
-            mb_losses = []
-            for idx in perm.split(bs, dim=1):
-                mb_losses.append(self._descend(data.obs[rows, idx], data.actions[rows, idx],
-                                               y_all[rows, idx], active))
-            per_mb = torch.stack(mb_losses, dim=1)                     # (S, minibatches)
-            on = torch.tensor(active, device=self.device)
-            loss_sum += torch.where(on, per_mb.sum(1), 0.0)
-            epoch_mean = per_mb.mean(1)
-            epoch_log.append((epoch_mean, list(active)))
-            for s in range(self.S):
-                if active[s] and epochs_done[s] == 0:
-                    first_epoch[s] = epoch_mean[s]
-            for s in range(self.S):
-                if active[s]:
-                    steps[s] += per_mb.shape[1]
-                    epochs_done[s] += 1
-            below = epoch_mean.tolist() if thr > 0 else [math.inf] * self.S
-            ending = [s for s in range(self.S) if active[s] and (epochs_done[s] == U or below[s] < thr)]
-            if ending:
-                stats = {s: {"loss_first": first_epoch[s], "epochs": float(epochs_done[s])} for s in ending}
-                self._end_subproblems(ending, epoch_mean, batches, result, stats)
-                for s in ending:
-                    epochs_done[s] = 0
-                    sub_done[s] += 1
-                    if s in result.diverged or sub_done[s] == n_updates:
-                        active[s] = False
-                    else:
-                        need_signal[s] = True
-
-        sums = loss_sum.tolist()
-        for mean, was_active in epoch_log:
-            for s, value in enumerate(mean.tolist()):
-                if was_active[s]:
-                    result.epoch_losses[s].append(value)
-        for s, a in enumerate(self.agents):
-            a.grad_steps += steps[s]
-            if steps[s]:
-                result.losses[s] = sums[s] / steps[s]
+        learner = StackedLearner(self, [(m if m is not None else given[0]).all() for m in memories])
+        active = [s not in self.stopped and m is not None for s, m in enumerate(memories)]
+        result = schedule.update_p_network(learner, n_updates, self.learn, active)
+        self.stopped.update(result.diverged)
         return result
 
-    def _end_subproblems(self, ending: list[int], last_epoch: Tensor, batches: list[Batch],
-                         result: StackedUpdate, stats: dict[int, dict]) -> None:
-        """End of a sub-problem for ``ending``: divergence check, then the agent's own
-        :meth:`dpnlab.agents.dqn.Agent.end_subproblem` (Eq. 18, the diagnostics, θ⁻ ← θ): its
-        net and target are views of the stacks, so it is the very code of the single-seed path
-        (the copy into the target's view is the stack's own slice copy)."""
-        sub_loss = last_epoch.tolist()    # one read per sub-problem
-        for s in ending:
-            if not math.isfinite(sub_loss[s]):
-                result.diverged[s] = Diverged(f"non-finite loss ({sub_loss[s]}) in UpdatePNetwork")
-                self.stopped.add(s)
-                continue
-            self.agents[s].end_subproblem(batches[s], stats={**stats[s], "loss_last": last_epoch[s]})
+
+class StackedLearner:
+    """A :class:`StackedAgents` group as :func:`dpnlab.agents.schedule.update_p_network`'s
+    learner: S seeds' D stacked on the device, stepped in one pass.
+
+    A sub-problem ends in the agent's own :meth:`dpnlab.agents.dqn.Agent.end_subproblem`
+    (Eq. 18, the diagnostics, θ⁻ ← θ): its net and target are views of the stacks, so it is the
+    very code of the single-seed path (the copy into the target's view is the stack's own slice copy).
+    """
+
+    def __init__(self, group: StackedAgents, batches: list[Batch]):
+        self.group, self.batches = group, batches
+        self.data = stack_batches(batches).to(group.device)
+        self.gens, self.device = [a.gen for a in group.agents], group.device
+        self.size = len(batches[0])
+        self.rows = torch.arange(group.S, device=group.device)[:, None]
+        self.y = torch.zeros(group.S, self.size, device=group.device)
+
+    def signals(self, fresh: Sequence[bool]) -> None:
+        keep = torch.tensor(list(fresh), device=self.device)[:, None]
+        self.y = torch.where(keep, self.group.teaching_signal(self.data), self.y)
+
+    def step(self, idx: Tensor, active: Sequence[bool]) -> Tensor:
+        d, rows = self.data, self.rows
+        losses = self.group._descend(d.obs[rows, idx], d.actions[rows, idx], self.y[rows, idx], active)
+        for a, on in zip(self.group.agents, active):
+            a.grad_steps += on
+        return losses
+
+    def end_subproblem(self, s: int, stats: dict) -> None:
+        self.group.agents[s].end_subproblem(self.batches[s], stats=stats)
 
 
 def make_group(agent_factory: Callable[[int], dqn.Agent], seeds: Sequence[int], precision: str = "fp32",
