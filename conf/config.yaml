@@ -1,20 +1,26 @@
-# dpnlab — top-level config. Defaults live here and in the config groups, nowhere else.
-# Order matters: later entries override earlier ones (the task sets its paper table,
-# an experiment preset overrides the task, the command line overrides everything).
+# dpnlab train / sweep — the primary config of training (`dpnlab report` has conf/report.yaml,
+# `dpnlab demo` conf/demo.yaml). Each default is stated once, here or in a config group: the
+# paper's budget (η, I, M, T, E, N, U, L, K) in the task file, learn.update_every in the algo
+# file, the store in tracking/store.yaml (dpnlab/config.py reads its dataclass defaults from these).
+# Order matters: later entries override earlier ones (the task sets its paper table, an
+# experiment preset overrides the task, its budget the preset, the command line everything).
 defaults:
   - _self_
+  - tracking: store   # tracking.uri, tracking.artifacts: shared with dpnlab report
   - algo: ddpn
   - task: reacher
   - init: none
   - line: null        # a figure's line = algo × init in one choice (conf/line/, for sweeps)
   - experiment: null
+  - budget: paper     # paper | cpu: a preset's CPU-sized budget (conf/budget/<preset>/cpu.yaml)
+  - hparams_search: null   # an Optuna search (conf/hparams_search/, hparams_search=tune_eta)
   - ablation: null    # one change at a time after the preset it changes (conf/ablation/, experiment=ablation_cpu)
+  - debug: null       # a tiny budget after everything else (conf/debug/, debug=smoke)
   - override hydra/job_logging: dpnlab   # libraries' log lines to the job's log file, dpnlab's to the terminal
 
 seed: 0
 seeds: null           # a list, e.g. seeds=[0,1,2]: train these seeds together in one process (overrides seed)
-eta: 1.0              # η, inverse temperature of the KL-regularised update (the task sets the paper's value)
-iterations: 16        # I
+# eta (η, inverse temperature of the KL-regularised update) and iterations (I): the task's table
 device: auto          # auto | cpu | cuda | cuda:N | mps
 threads: 2            # torch intra-op threads (use 1 per job when jobs run in parallel)
 flush_denormal: true  # denormal floats (< 1.2e-38) flushed to zero on the CPU: Adam's moments of dead units
@@ -27,19 +33,13 @@ keep_checkpoints: false  # true: also keep checkpoint-<i>.pt after each iteratio
 note: null            # free text logged with the run (the *_cpu presets say what they scale down)
 
 learn:
-  episodes: 5         # M   episodes per iteration
-  steps: 30           # T   steps per episode (episodes end by truncation)
-  memory: 450         # E   local memory D (FIFO, newest E transitions)
-  target_updates: 2   # N   target-network updates per UpdatePNetwork
-  epochs: 80          # U   epochs over D per target update
-  demo_samples: 300   # L   demonstration transitions for init=demo
-  init_updates: 20    # K   target updates at initialisation (Algorithm 2)
+  # episodes M, steps T, memory E, target_updates N, epochs U, demo_samples L, init_updates K:
+  # the task's table (conf/task/); update_every (step | episode | iteration): the algo's
   batch_size: 32
   gamma: 0.99         # (ours: the paper gives none)
   lr: 1.0e-4
   optimizer: adam     # adam | rmsprop
   loss_threshold: 0.0 # >0: stop a sub-problem early when an epoch's mean loss is below it
-  update_every: episode  # step | episode | iteration   (algo sets its own default)
   eval_episodes: 1    # greedy episodes per iteration for eval/avg_reward
   diverge_above: 1.0e6  # |loss|, |P|/|Q| or Bellman error above this (or NaN/inf) stops the run as diverged
   precision: fp32     # fp32 | bf16 | auto: bf16 autocast for the updates' network passes (fp32 weights and signals)
@@ -49,10 +49,8 @@ learn:
   drop_last: false    # true: no step on an epoch's short last minibatch (450 = 14·32 + 2)
   eval_set: -1        # transitions in the task's fixed evaluation set for Fig. 7 (-1: learn.memory; 0: none)
 
-tracking:
-  uri: null           # null = sqlite:///<abs>/runs/mlflow.db ; or http://host:port
+tracking:             # uri, artifacts: conf/tracking/store.yaml
   experiment: null    # null = the task's experiment name
-  artifacts: null     # null = <abs>/runs/artifacts (only used with the embedded store)
   checkpoint: true    # save the final checkpoint as an artifact
 
 hydra:
@@ -71,14 +69,3 @@ hydra:
     capture_warnings:   # warnings.warn -> the job's log file (dpnlab.logs)
       _target_: dpnlab.logs.CaptureWarnings
 
-demo:
-  mode: scripted      # scripted | human   (dpnlab demo)
-  out: null           # default runs/demos/<task>-<mode>-L<L>.npz
-
-report:               # dpnlab report (ignored by train); the selections below are ANDed
-  experiment: null    # MLflow experiment name(s): report.experiment=a,b  (null = all but `reports`)
-  sweep: null         # a sweep: its sweep_id tag or its parent run id
-  filter: null        # an MLflow filter string, e.g. "params.eta = '0.1'"
-  out: null           # null = runs/reports/<timestamp>/
-  threshold: null     # train/avg_reward level for the summary's samples_to_threshold (null = NaN)
-  by: null            # more group keys besides task/n_dof/algo/init/eta: report.by=learn.gamma,note

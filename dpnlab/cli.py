@@ -21,10 +21,10 @@ from hydra._internal.utils import get_args_parser
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import HydraException, MissingConfigException
-from omegaconf import ListConfig, OmegaConf
+from omegaconf import ListConfig, OmegaConf, open_dict
 from omegaconf.errors import InterpolationResolutionError, OmegaConfBaseException
 
-from dpnlab.config import ConfigError, check_branch_keys, validate
+from dpnlab.config import ConfigError, check_branch_keys, check_budget, validate, validate_demo
 
 # Only what parsing and validating the user's input needs (the config, the signal guard) is
 # imported here. A command's own module (torch, MLflow, pandas under it) is imported by the
@@ -58,8 +58,6 @@ PLAIN = {"report": "dpnlab.commands.report:main", "rollout": "dpnlab.commands.ro
          "claims": "dpnlab.commands.claims:main", "import": "dpnlab.commands.import_runs:main",
          "results": "dpnlab.commands.results:main", "branches": "dpnlab.commands.branches:main"}
 
-#: where ``dpnlab demo`` keeps its log (demo.log, .hydra/): named as a demo, not as a training run
-DEMO_DIR = "runs/hydra/${now:%Y-%m-%d}/${now:%H-%M-%S}-demo-${task.name}-${demo.mode}"
 
 
 def _version() -> str:
@@ -74,6 +72,8 @@ _CONF = "pkg://dpnlab_conf"
 #: the Hydra commands' job functions, "module:function": imported once the overrides passed
 HYDRA = {"train": "dpnlab.commands.train:train_entry", "sweep": "dpnlab.commands.train:train_entry",
          "demo": "dpnlab.commands.demo:demo_entry"}
+#: each Hydra command's primary config in conf/ (demo's adds ``demo.*`` and its log dir to train's)
+PRIMARY = {"train": "config", "sweep": "config", "demo": "demo"}
 
 
 def _command(ref: str):
@@ -95,10 +95,10 @@ MAX_COMBINATIONS = 24
 #: config groups: a swept group changes the keys under it (``line``, ``experiment`` and
 #: ``ablation`` change keys anywhere)
 _GROUPS = {"algo": ("algo",), "task": ("task",), "init": ("init",), "line": ("algo", "init"),
-           "experiment": ("",), "ablation": ("",)}
+           "experiment": ("",), "ablation": ("",), "budget": ("",), "hparams_search": ("",), "debug": ("",)}
 
 
-def preflight(overrides: list[str], multirun: bool = False) -> str | None:
+def preflight(overrides: list[str], multirun: bool = False, config: str = "config") -> str | None:
     """Parse, compose and validate the overrides before Hydra runs, so that a bad override is one
     line and nothing (no run dir, no sweep dir, no MLflow run) is made.
 
@@ -109,7 +109,7 @@ def preflight(overrides: list[str], multirun: bool = False) -> str | None:
     (``eta=1,-1``) is left to its job, which the sweep table lists as invalid. Swept values
     that cannot be enumerated (an Optuna ``interval(...)``) are left to the sweeper.
     An unknown option of a config group gets Hydra's message on one line, with the available
-    options. Returns the error line, or None.
+    options. ``config``: the command's primary config (:data:`PRIMARY`). Returns the error line, or None.
     """
     for item in overrides:
         if item.split("=", 1)[0].strip() == "" and "=" in item:
@@ -149,15 +149,20 @@ def preflight(overrides: list[str], multirun: bool = False) -> str | None:
         else:
             fixed.append(o.input_line)
     choices = [values for _, values in swept if values]
+    if "budget" in keys:   # each job's preset must have that budget, not only the first one's
+        for combo in itertools.islice(itertools.product(*choices), MAX_COMBINATIONS):
+            problem = _budget_problem(fixed + list(combo), config)
+            if problem:
+                return problem
     combos = itertools.islice(itertools.product(*choices), MAX_COMBINATIONS)
-    first = _check_composed(fixed + list(next(combos)), first=True)
+    first = _check_composed(fixed + list(next(combos)), first=True, config=config)
     if first is None and hydra_keys:
-        first = _check_hydra(fixed + hydra_keys, multirun)
+        first = _check_hydra(fixed + hydra_keys, multirun, config)
     if first is None or not swept:
         return first
     errors = [first]
     for combo in combos:   # is it the fixed values? then no combination of the swept ones passes
-        problem = _check_composed(fixed + list(combo), first=False)
+        problem = _check_composed(fixed + list(combo), first=False, config=config)
         if problem is None:
             return None
         errors.append(problem)
@@ -174,15 +179,21 @@ def _under_key(error_key: str, swept: str) -> bool:
     return any(p == "" or error_key == p or error_key.startswith(p + ".") for p in prefixes)
 
 
-def _check_composed(overrides: list[str], first: bool) -> str | None:
+def _check_composed(overrides: list[str], first: bool, config: str = "config") -> str | None:
     """Compose ``overrides`` and validate the result: the error line, or None. ``first``: the
     first combination, whose composition errors are reported; for later ones a composition
-    error is left to Hydra (it is not what this check looks for)."""
+    error is left to Hydra (it is not what this check looks for). A ``budget=`` the preset has
+    no file for is an error (:func:`dpnlab.config.check_budget`)."""
     GlobalHydra.instance().clear()
     try:
         with initialize_config_module(config_module="dpnlab_conf", version_base=None):
-            cfg = compose("config", overrides=overrides)
-        return _unresolvable(cfg) or _invalid(cfg)
+            cfg = compose(config, overrides=overrides, return_hydra_config=True)
+        check_budget(OmegaConf.to_container(cfg.hydra.runtime.choices))
+        with open_dict(cfg):
+            del cfg["hydra"]
+        return _unresolvable(cfg) or _invalid(cfg, config)
+    except ConfigError as err:
+        return str(err)
     except MissingConfigException as err:   # unknown group option: one line, with the options
         return _missing_line(err) if first else None
     except (HydraException, ValueError, OmegaConfBaseException) as err:   # ValueError: e.g. `algo=1`
@@ -191,7 +202,24 @@ def _check_composed(overrides: list[str], first: bool) -> str | None:
         GlobalHydra.instance().clear()
 
 
-def _check_hydra(overrides: list[str], multirun: bool) -> str | None:
+def _budget_problem(overrides: list[str], config: str) -> str | None:
+    """``budget=cpu`` with a preset that has no cpu budget: one line (a composition error is
+    :func:`_check_composed`'s to report)."""
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module="dpnlab_conf", version_base=None):
+            cfg = compose(config, overrides=overrides, return_hydra_config=True)
+        check_budget(OmegaConf.to_container(cfg.hydra.runtime.choices))
+    except ConfigError as err:
+        return str(err)
+    except (HydraException, ValueError, OmegaConfBaseException):
+        return None
+    finally:
+        GlobalHydra.instance().clear()
+    return None
+
+
+def _check_hydra(overrides: list[str], multirun: bool, config: str = "config") -> str | None:
     """Hydra's own keys (``hydra.run.dir=``, ``hydra/launcher=``) composed with Hydra's config
     and the job's dir resolved: a wrong one is one line here, where Hydra would print its
     message over several lines (and a dir it cannot name after an error in its error handler)."""
@@ -199,7 +227,7 @@ def _check_hydra(overrides: list[str], multirun: bool) -> str | None:
     GlobalHydra.instance().clear()
     try:
         with initialize_config_module(config_module="dpnlab_conf", version_base=None):
-            cfg = compose("config", overrides=overrides, return_hydra_config=True)
+            cfg = compose(config, overrides=overrides, return_hydra_config=True)
         OmegaConf.select(cfg, key)   # resolves its interpolations
     except MissingConfigException as err:
         return _missing_line(err)
@@ -221,14 +249,14 @@ def _missing_line(err: MissingConfigException) -> str:
     return "; ".join(head[:2]) + (f": {', '.join(options)}" if options else "")
 
 
-def _invalid(cfg) -> str | None:
+def _invalid(cfg, config: str = "config") -> str | None:
     """What :func:`dpnlab.config.validate` (the job's own check) says of the composed config;
     None where it needs what only a Hydra job knows (``${hydra:...}``: the job checks it)."""
     seeds = OmegaConf.select(cfg, "seeds", throw_on_missing=False)
     if seeds is not None and not isinstance(seeds, ListConfig):
         return f"seeds: must be a list of seeds, e.g. seeds=[0,1,2] (one seed: seed={seeds}), got {seeds!r}"
     try:
-        validate(cfg)
+        validate_demo(cfg) if config == "demo" else validate(cfg)
     except ConfigError as err:
         return None if "HydraConfig was not set" in str(err) else str(err)
     return None
@@ -296,7 +324,7 @@ def _run_hydra(job_name: str, argv: list[str]) -> int:
     flags = [a for a in argv if a in ("--multirun", "-m")]
     options, rest, problem = _split_options([a for a in argv if a not in ("--multirun", "-m")])
     if not problem and not options:
-        problem = preflight(rest, multirun=len(flags) > 0)
+        problem = preflight(rest, multirun=len(flags) > 0, config=PRIMARY[job_name])
     if problem:
         print(f"dpnlab: error: {problem}", file=sys.stderr)
         return 2
@@ -311,7 +339,7 @@ def _run_hydra(job_name: str, argv: list[str]) -> int:
     JobState = _command("dpnlab.jobs.job_info:JobState")
     sweep = importlib.import_module("dpnlab.commands.sweep")
     SweepSummary, report_sweep = sweep.SweepSummary, sweep.report_sweep
-    app = hydra.main(version_base=None, config_path=_CONF, config_name="config")(_command(HYDRA[job_name]))
+    app = hydra.main(version_base=None, config_path=_CONF, config_name=PRIMARY[job_name])(_command(HYDRA[job_name]))
     JobState.started = False
     SweepSummary.sweep_dir, SweepSummary.failed = None, 0
     try:
@@ -367,9 +395,7 @@ def _main(argv: list[str]) -> int:
         return code or (1 if _command("dpnlab.commands.sweep:SweepSummary").failed else 0)
     if cmd == "demo":   # `mode=human` and `out=FILE` are short for demo.mode / demo.out
         rest = [f"demo.{a}" if a.split("=", 1)[0] in ("mode", "out") else a for a in rest]
-        if not any(a.split("=", 1)[0] == "hydra.run.dir" for a in rest):   # its log, not a run's dir
-            rest = [*rest, f"hydra.run.dir={DEMO_DIR}"]
-        return _run_hydra("demo", rest)
+        return _run_hydra("demo", rest)   # conf/demo.yaml names its log dir
     if cmd == "ui":
         return _command("dpnlab.commands.ui:ui")(rest)
     if cmd in PLAIN:   # commands with key=value arguments of their own (no Hydra job)

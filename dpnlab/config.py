@@ -4,6 +4,16 @@ Hydra composes ``conf/``; :func:`validate` checks the result against these datac
 (unknown keys, wrong types) and against the values that cannot work (η ≤ 0, E < minibatch,
 negative counts, ...) *before any work starts*, so that a bad run never creates an MLflow
 run or a checkpoint. Every problem becomes one :class:`ConfigError` line naming the key.
+
+**Each default is stated once, in ``conf/``** (the yaml a user reads with ``--cfg job`` and
+overrides): ``conf/config.yaml`` and ``conf/tracking/store.yaml`` for training, the task file for
+the paper's budget (η, I, M, T, E, N, U, L, K), the algo file for ``learn.update_every``,
+``conf/report.yaml`` and ``conf/demo.yaml`` for those commands. The dataclasses below hold the
+types, and take their defaults from those files (:data:`_D`): they are what a checkpoint older
+than a key gets, and ``Config()``. A default written here as a literal would be a second copy
+that drifts (``tests/test_config_defaults.py`` fails on one). Only keys no yaml states (the
+DQN's ε schedule and replay for a DPN run, ``task.kwargs``, ``init.demo_file`` of none) are the
+dataclasses' own; a yaml that states one of them must state the same value.
 """
 
 from __future__ import annotations
@@ -13,16 +23,38 @@ import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from importlib.resources import files
 from typing import Any, Optional
 
 import dpnlab_tasks  # noqa: F401  (registers the gymnasium ids check_task_kwargs looks up)
 import gymnasium as gym
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
 
 from dpnlab.errors import ConfigError
 
 TASK_META_KEYS = ("name", "env_id", "experiment")
+#: sections a checkpoint's config held when train's config carried the other commands' keys
+LEGACY_SECTIONS = ("demo", "report")
+
+
+def _yaml(*parts: str) -> DictConfig:
+    node = OmegaConf.create(files("dpnlab_conf").joinpath(*parts).read_text())
+    return OmegaConf.masked_copy(node, [k for k in node if k not in ("defaults", "hydra")])
+
+
+#: the defaults as ``conf/`` states them for a plain ``dpnlab train`` (algo ddpn = dpn + dueling,
+#: task reacher, init none): the one source of the dataclasses' defaults below
+_D = OmegaConf.merge(_yaml("config.yaml"), {"tracking": _yaml("tracking", "store.yaml")},
+                     {"algo": _yaml("algo", "dqn.yaml").algo},   # ε schedule, replay: the DQN family's
+                     _yaml("algo", "dpn.yaml"), _yaml("algo", "ddpn.yaml"), _yaml("task", "reacher.yaml"),
+                     {"init": _yaml("init", "none.yaml")}, _yaml("report.yaml"), _yaml("demo.yaml"))
+
+
+def _d(key: str, default: Any = None) -> Any:
+    """``conf/``'s default of ``key`` (``learn.epochs``); ``default`` only for keys no yaml states."""
+    value = OmegaConf.select(_D, key, default=default)
+    return value if not isinstance(value, DictConfig) else OmegaConf.to_container(value)
 
 
 def seed_tag(seed: Any, seeds: Any = None) -> str:
@@ -42,106 +74,104 @@ OmegaConf.register_new_resolver("pid", lambda: str(os.getpid()), use_cache=True,
 
 @dataclass
 class LearnConfig:
-    episodes: int = 5
-    steps: int = 30
-    memory: int = 450
-    target_updates: int = 2
-    epochs: int = 80
-    demo_samples: int = 300
-    init_updates: int = 20
-    batch_size: int = 32
-    gamma: float = 0.99
-    lr: float = 1e-4
-    optimizer: str = "adam"
-    loss_threshold: float = 0.0
-    update_every: str = "episode"
-    eval_episodes: int = 1
-    diverge_above: float = 1.0e6
-    precision: str = "fp32"   # fp32 | bf16 | auto: the network passes of the updates (dpnlab.seeds.precision)
-    stack: str = "auto"       # auto | off | vmap | grouped: a group's updates stacked or seed by seed
-    parallel_seeds: str = "auto"  # auto | n >= 1: seeds of a group updated at once, one torch thread each
-    grad_clip: float = 0.0    # > 0: clip each step's total gradient norm to this (0 = off)
-    drop_last: bool = False   # no gradient step on an epoch's short last minibatch (450 = 14·32 + 2)
-    eval_set: int = -1        # transitions in the task's fixed evaluation set (-1: learn.memory; 0: none)
+    episodes: int = _d("learn.episodes")
+    steps: int = _d("learn.steps")
+    memory: int = _d("learn.memory")
+    target_updates: int = _d("learn.target_updates")
+    epochs: int = _d("learn.epochs")
+    demo_samples: int = _d("learn.demo_samples")
+    init_updates: int = _d("learn.init_updates")
+    batch_size: int = _d("learn.batch_size")
+    gamma: float = _d("learn.gamma")
+    lr: float = _d("learn.lr")
+    optimizer: str = _d("learn.optimizer")
+    loss_threshold: float = _d("learn.loss_threshold")
+    update_every: str = _d("learn.update_every")
+    eval_episodes: int = _d("learn.eval_episodes")
+    diverge_above: float = _d("learn.diverge_above")
+    precision: str = _d("learn.precision")   # fp32 | bf16 | auto: the updates' network passes (dpnlab.seeds.precision)
+    stack: str = _d("learn.stack")   # auto | off | vmap | grouped: a group's updates stacked or seed by seed
+    parallel_seeds: str = _d("learn.parallel_seeds")   # auto | n >= 1: seeds updated at once, a torch thread each
+    grad_clip: float = _d("learn.grad_clip")   # > 0: clip each step's total gradient norm to this (0 = off)
+    drop_last: bool = _d("learn.drop_last")   # no gradient step on an epoch's short last minibatch (450 = 14·32 + 2)
+    eval_set: int = _d("learn.eval_set")   # the task's fixed evaluation set's size (-1: learn.memory; 0: none)
 
 
 @dataclass
 class AlgoConfig:
-    name: str = "ddpn"
-    family: str = "dpn"
-    dueling: bool = False
-    operator: str = "lse"
-    loss: str = "mse"
-    epsilon_start: float = 1.0
-    epsilon_end: float = 0.05
-    epsilon_fraction: float = 0.5
-    target_every: Optional[int] = None   # None: one iteration of samples, M·T (resolved by validate)
-    replay: int = 100000
+    name: str = _d("algo.name")
+    family: str = _d("algo.family")
+    dueling: bool = _d("algo.dueling")
+    operator: str = _d("algo.operator")
+    loss: str = _d("algo.loss")
+    epsilon_start: float = _d("algo.epsilon_start")
+    epsilon_end: float = _d("algo.epsilon_end")
+    epsilon_fraction: float = _d("algo.epsilon_fraction")
+    target_every: Optional[int] = _d("algo.target_every")   # None: one iteration of samples, M·T (resolved by validate)
+    replay: int = _d("algo.replay")
 
 
 @dataclass
 class TaskConfig:
-    name: str = "reacher"
-    env_id: str = "dpnlab/Reacher-v0"
-    experiment: str = "reacher"
+    name: str = _d("task.name")
+    env_id: str = _d("task.env_id")
+    experiment: str = _d("task.experiment")
     kwargs: dict = field(default_factory=dict)  # the yaml's other task keys, passed to the env
 
 
 @dataclass
 class InitConfig:
-    name: str = "none"
-    demo_file: Optional[str] = None
+    name: str = _d("init.name")
+    demo_file: Optional[str] = _d("init.demo_file")
 
 
 @dataclass
 class TrackingConfig:
-    uri: Optional[str] = None
-    experiment: Optional[str] = None
-    artifacts: Optional[str] = None
-    checkpoint: bool = True
+    uri: Optional[str] = _d("tracking.uri")
+    experiment: Optional[str] = _d("tracking.experiment")
+    artifacts: Optional[str] = _d("tracking.artifacts")
+    checkpoint: bool = _d("tracking.checkpoint")
 
 
 @dataclass
 class DemoConfig:
-    """Options of ``dpnlab demo`` (ignored by train)."""
-    mode: str = "scripted"        # scripted | human
-    out: Optional[str] = None     # default runs/demos/<task>-<L>.npz
+    """Options of ``dpnlab demo`` (``conf/demo.yaml``; :func:`validate_demo`)."""
+    mode: str = _d("demo.mode")   # scripted | human
+    out: Optional[str] = _d("demo.out")   # default runs/demos/<task>-<L>.npz
 
 
 @dataclass
 class ReportConfig:
-    """Options of ``dpnlab report`` (ignored by train): which runs, where the files go.
+    """Options of ``dpnlab report`` (``conf/report.yaml``): which runs, where the files go.
 
     The selections are ANDed; none at all selects every run outside the ``reports`` experiment.
     """
-    experiment: Optional[list[str]] = None   # MLflow experiment names
-    sweep: Optional[str] = None               # tag sweep_id, or the sweep's parent run id
-    filter: Optional[str] = None              # an MLflow search filter string
-    out: Optional[str] = None                 # default runs/reports/<timestamp>/
-    threshold: Optional[float] = None         # train/avg_reward level for samples_to_threshold
-    by: Optional[list[str]] = None            # more group keys: params (learn.gamma, task.zero_pose) or note
+    experiment: Optional[list[str]] = _d("report.experiment")   # MLflow experiment names
+    sweep: Optional[str] = _d("report.sweep")   # tag sweep_id, or the sweep's parent run id
+    filter: Optional[str] = _d("report.filter")   # an MLflow search filter string
+    out: Optional[str] = _d("report.out")   # default runs/reports/<timestamp>/
+    threshold: Optional[float] = _d("report.threshold")   # train/avg_reward level for samples_to_threshold
+    by: Optional[list[str]] = _d("report.by")   # more group keys: params (learn.gamma, task.zero_pose) or note
 
 
 @dataclass
 class Config:
-    seed: int = 0
-    seeds: Optional[list[int]] = None   # train these seeds together in one process (dpnlab.seeds.group)
-    eta: float = 1.0
-    iterations: int = 16
-    device: str = "auto"
-    threads: int = 2
-    flush_denormal: bool = True   # FTZ/DAZ on the CPU (dpnlab.seeds.precision.cpu_float_mode)
-    resume: Optional[str] = None
-    branch: Optional[str] = None   # a checkpoint to start a new run from (dpnlab.jobs.branch)
-    keep_checkpoints: bool = False   # keep checkpoint-<i>.pt beside checkpoint.pt after each iteration
-    note: Optional[str] = None   # free text logged as a param: what a preset scales down (shown on report figures)
+    seed: int = _d("seed")
+    seeds: Optional[list[int]] = _d("seeds")   # train these seeds together in one process (dpnlab.seeds.group)
+    eta: float = _d("eta")
+    iterations: int = _d("iterations")
+    device: str = _d("device")
+    threads: int = _d("threads")
+    flush_denormal: bool = _d("flush_denormal")   # FTZ/DAZ on the CPU (dpnlab.seeds.precision.cpu_float_mode)
+    resume: Optional[str] = _d("resume")
+    branch: Optional[str] = _d("branch")   # a checkpoint to start a new run from (dpnlab.jobs.branch)
+    keep_checkpoints: bool = _d("keep_checkpoints")   # keep checkpoint-<i>.pt beside checkpoint.pt after each iteration
+    note: Optional[str] = _d("note")   # free text logged as a param: what a preset scales down (on report figures)
     learn: LearnConfig = field(default_factory=LearnConfig)
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
     init: InitConfig = field(default_factory=InitConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
-    demo: DemoConfig = field(default_factory=DemoConfig)
-    report: ReportConfig = field(default_factory=ReportConfig)
 
     @property
     def total_steps(self) -> int:
@@ -167,6 +197,9 @@ def validate(cfg: DictConfig | dict) -> Config:
     except OmegaConfBaseException as err:
         raise ConfigError(_omegaconf_line(err)) from None
     raw.pop("hydra", None)
+    if not isinstance(cfg, DictConfig):   # a checkpoint's config from when train's held them (ignored)
+        for section in LEGACY_SECTIONS:
+            raw.pop(section, None)
     task = dict(raw.get("task") or {})
     raw["task"] = {k: task.pop(k) for k in TASK_META_KEYS if k in task} | {"kwargs": task}
     try:
@@ -233,12 +266,45 @@ def validate(cfg: DictConfig | dict) -> Config:
     if A.family == "supervised":
         _check(c.init.name == "demo", "init", "algo=supervised learns from demonstrations: use init=demo",
                c.init.name)
-    _check(c.demo.mode in ("scripted", "human"), "demo.mode", "must be scripted or human", c.demo.mode)
     _check(c.device == "auto" or c.device.split(":")[0] in ("cpu", "cuda", "mps"), "device",
            "must be auto, cpu, cuda, cuda:N or mps", c.device)
     check_task_kwargs(c.task)
     check_values(c)   # contradictions between keys, seed range, store URI
     return c
+
+
+def validate_demo(cfg: DictConfig) -> tuple[Config, DemoConfig]:
+    """``dpnlab demo``'s composed config (``conf/demo.yaml``: the training config and ``demo.*``)."""
+    demo = cfg.get("demo") or {}
+    try:
+        d: DemoConfig = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(DemoConfig), demo))
+    except OmegaConfBaseException as err:
+        raise ConfigError("demo." + _omegaconf_line(err)) from None
+    _check(d.mode in ("scripted", "human"), "demo.mode", "must be scripted or human", d.mode)
+    train = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "demo"])
+    return validate(train), d
+
+
+def check_budget(choices: dict[str, Any]) -> None:
+    """``budget=<b>`` other than ``paper`` needs the preset's own ``conf/budget/<preset>/<b>.yaml``
+    (its defaults list names it): a preset without one would silently run at the paper's budget.
+    ``choices`` is Hydra's ``hydra.runtime.choices``."""
+    budget = choices.get("budget") or "paper"
+    if budget == "paper" or any(k.startswith("budget/") and v == budget for k, v in choices.items()):
+        return
+    preset = choices.get("experiment")
+    if preset is None:
+        raise ConfigError(f"budget: budget={budget} scales a preset: give experiment=<preset> "
+                          "(presets with a cpu budget: conf/budget/<preset>/)")
+    twin = files("dpnlab_conf").joinpath("experiment", f"{preset}_{budget}.yaml")
+    hint = f"; its own {budget}-sized preset is experiment={preset}_{budget}" if twin.is_file() else ""
+    raise ConfigError(f"budget: experiment={preset} has no {budget} budget (conf/budget/<preset>/{budget}.yaml "
+                      f"exists for: {', '.join(_budget_presets(budget)) or 'none'}){hint}")
+
+
+def _budget_presets(budget: str) -> list[str]:
+    root = files("dpnlab_conf").joinpath("budget")
+    return sorted(p.name for p in root.iterdir() if p.is_dir() and p.joinpath(f"{budget}.yaml").is_file())
 
 
 SEED_MAX = 2**32 - 1          # numpy's legacy seeding and gymnasium's reset seeds stop here
@@ -349,7 +415,8 @@ BRANCH_FIXED = {"learn.memory": _SHAPE, "learn.batch_size": _SHAPE, "learn.steps
                 "seeds": "a branch is one run, from one seed's checkpoint",
                 "resume": "resume continues a run, branch starts a new one from a checkpoint: give one of them",
                 **{g: "the config is the checkpoint's: give the keys to change one by one"
-                   for g in ("algo", "task", "init", "line", "experiment", "ablation")}}
+                   for g in ("algo", "task", "init", "line", "experiment", "ablation", "budget", "hparams_search",
+                             "debug")}}
 
 
 def check_branch_keys(keys: Sequence[str]) -> None:
@@ -405,4 +472,8 @@ def compose(overrides: list[str] | None = None) -> Config:
 
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module="dpnlab_conf", version_base=None):
-        return validate(hydra_compose("config", overrides=list(overrides or [])))
+        cfg = hydra_compose("config", overrides=list(overrides or []), return_hydra_config=True)
+    check_budget(OmegaConf.to_container(cfg.hydra.runtime.choices))
+    with open_dict(cfg):
+        del cfg["hydra"]
+    return validate(cfg)

@@ -1,6 +1,8 @@
 """Every committed preset starts: each ``conf/experiment/*.yaml`` runs as
-``dpnlab sweep experiment=<preset>`` for one iteration at a tiny budget, under its own launcher
-(joblib where it names joblib) and with its own ``seeds``, its grid cut to one or two values.
+``dpnlab sweep experiment=<preset>`` (and each debug, hparams_search and budget config as
+``debug=<x>``, ``hparams_search=<x>``, ``experiment=<preset> budget=<b>``) for one iteration at a
+tiny budget, under its own launcher (joblib where it names joblib) and with its own ``seeds``,
+its grid cut to one or two values.
 
 A preset that cannot start never lands again: e.g. the cloth seed groups under joblib, whose
 loky workers died with ``EnvWorkerError: env 0: its worker process died`` (``dpnlab sweep
@@ -20,7 +22,12 @@ import pytest
 import yaml
 from conftest import REPO, cli_env, dpnlab_command
 
-PRESETS = sorted(p.stem for p in (REPO / "conf" / "experiment").glob("*.yaml"))
+#: every committed preset as a command line names it (``experiment=<x>``, the aliases among them),
+#: and the configs of the other groups that are started alone (conf/debug/, conf/hparams_search/)
+#: or scale a preset (``budget=cpu``, conf/budget/<preset>/cpu.yaml)
+PRESETS = [f"experiment={p.stem}" for p in sorted((REPO / "conf" / "experiment").glob("*.yaml"))] + \
+    [f"{g}={p.stem}" for g in ("debug", "hparams_search") for p in sorted((REPO / "conf" / g).glob("*.yaml"))] + \
+    [f"experiment={p.parent.name} budget={p.stem}" for p in sorted((REPO / "conf" / "budget").glob("*/*.yaml"))]
 
 #: a budget of seconds per job, whatever the preset's: one iteration of one short episode, one
 #: epoch of one target update on a memory of two minibatches, four demonstrations (init=demo)
@@ -33,38 +40,32 @@ PICK = {"line": "random,supervised"}
 N_TRIALS = 2   # tune_eta (Optuna): trials instead of a grid
 
 
-def _chain(name: str) -> list[dict]:
-    """The preset's yaml and those it extends (``defaults: - fig5_cpu``), the preset's own first."""
-    out, todo = [], [name]
-    while todo:
-        text = yaml.safe_load((REPO / "conf" / "experiment" / f"{todo.pop()}.yaml").read_text()) or {}
-        out.append(text)
-        todo += [d for d in text.get("defaults") or [] if isinstance(d, str) and d != "_self_"]
-    return out
+def preset_facts(preset: str) -> dict:
+    """What the preset sets that the test keeps: its grid, launcher, sweeper and seeds, read off
+    the config Hydra composes for it (aliases, budgets and the presets they extend included)."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf
+
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module="dpnlab_conf", version_base=None):
+            cfg = compose("config", overrides=preset.split(), return_hydra_config=True)
+    finally:
+        GlobalHydra.instance().clear()
+    choices = cfg.hydra.runtime.choices
+    params = cfg.hydra.sweeper.get("params")
+    return {"params": {} if params is None else OmegaConf.to_container(params),
+            "seeds": cfg.get("seeds") and list(cfg.seeds),
+            "joblib": choices["hydra/launcher"] == "joblib", "optuna": choices["hydra/sweeper"] == "optuna"}
 
 
-def _first(chain: list[dict], get) -> object:
-    return next((v for v in map(get, chain) if v is not None), None)
-
-
-def preset_facts(name: str) -> dict:
-    """What the preset sets that the test keeps: its grid, launcher, sweeper and seeds."""
-    chain = _chain(name)
-    overrides = [d for t in chain for d in t.get("defaults") or [] if isinstance(d, dict)]
-    params: dict = {}
-    for t in reversed(chain):   # the base's grid, then the preset's keys over it (as Hydra merges)
-        params |= ((t.get("hydra") or {}).get("sweeper") or {}).get("params") or {}
-    return {"params": params, "seeds": _first(chain, lambda t: t.get("seeds")),
-            "joblib": any(d.get("override /hydra/launcher") == "joblib" for d in overrides),
-            "optuna": any(d.get("override /hydra/sweeper") == "optuna" for d in overrides)}
-
-
-def preset_grid(name: str) -> tuple[list[str], int]:
+def preset_grid(preset: str) -> tuple[list[str], int]:
     """The preset's own sweep cut down (the first swept key to two values, the others to one,
     :data:`PICK` where given), as command-line sweeps (``line=random,supervised``: what a user
     types; Hydra's basic sweeper lets them replace the preset's grid key by key), and the number
     of jobs that makes."""
-    facts = preset_facts(name)
+    facts = preset_facts(preset)
     if facts["optuna"]:
         return [f"hydra.sweeper.n_trials={N_TRIALS}"], N_TRIALS
     out, jobs = [], 1
@@ -77,12 +78,12 @@ def preset_grid(name: str) -> tuple[list[str], int]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("preset", PRESETS)
+@pytest.mark.parametrize("preset", PRESETS, ids=[p.replace(" ", "+") for p in PRESETS])
 def test_every_preset_starts_under_its_own_launcher(tmp_path: Path, preset: str):
     grid, jobs = preset_grid(preset)
     env = cli_env() | {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     env["PYOPENGL_PLATFORM"] = os.environ.get("PYOPENGL_PLATFORM", env["MUJOCO_GL"])
-    args = ["sweep", f"experiment={preset}", *grid, *TINY]
+    args = ["sweep", *preset.split(), *grid, *TINY]
     t0 = time.monotonic()
     p = subprocess.run([*dpnlab_command(), *args], cwd=tmp_path, env=env, capture_output=True, text=True,
                        timeout=900)

@@ -2,10 +2,13 @@
 # Paper Fig. 11: folding a t-shirt (Table 3, Algorithm 3's reward), Dueling DPN vs Dueling
 # DQN with and without prior-policy initialisation, supervised and random reference lines.
 #   dpnlab sweep experiment=fig11_tshirt
+#   dpnlab sweep experiment=fig11_tshirt budget=cpu   (U = 10: conf/budget/fig11_tshirt/cpu.yaml)
 # Table 3 as printed (U=30, 80 demonstrations + 120 samples); 5 seeds (paper: 3 runs), two
 # jobs at a time with one torch thread each. Measured: 34 min on 2 CPU cores (40 runs, the
 # Sapphire-Rapids Xeon; the DDPN+demo and `_episode`+demo groups are the long jobs, 16-18 min).
 defaults:
+  - _self_
+  - optional /budget/fig11_tshirt@_global_: ${budget}
   - override /task: tshirt
   - override /hydra/launcher: joblib
 note: "fig11_tshirt: Table 3 as printed (U=30, 80 demos + 120 samples), 5 seeds (paper: 3 runs)"
@@ -18,4 +21,4 @@ hydra:
     n_jobs: 2
   sweeper:
     params:
-      line: ddpn,ddpn_demo,dueling_dqn,dueling_dqn_demo,dueling_dqn_episode,dueling_dqn_episode_demo,supervised,random
+      line: ddpn_demo,dueling_dqn_demo,dueling_dqn_episode_demo,ddpn,dueling_dqn,dueling_dqn_episode,supervised,random

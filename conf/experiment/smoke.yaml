@@ -1,14 +1,5 @@
 # @package _global_
-# A run of a few seconds: for tests and first tries. Same code path as a real run.
-iterations: 2
-learn:
-  episodes: 2
-  steps: 5
-  memory: 40
-  epochs: 2
-  target_updates: 1
-  demo_samples: 20
-  init_updates: 1
-  batch_size: 8
-task:
-  experiment: smoke
+# Alias of `debug=smoke` (conf/debug/smoke.yaml), kept for the command lines and tests that
+# name it as a preset: `dpnlab train experiment=smoke`.
+defaults:
+  - /debug/smoke

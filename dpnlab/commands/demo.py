@@ -7,7 +7,7 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from dpnlab import demos
-from dpnlab.config import ConfigError, validate
+from dpnlab.config import ConfigError, validate_demo
 from dpnlab.demos import DemoError
 from dpnlab.envs import make_env
 from dpnlab.jobs.ending import discard_own_dir
@@ -23,19 +23,19 @@ def demo_entry(dcfg: DictConfig) -> None:
     whose path is printed."""
     JobState.started = True
     try:
-        cfg = validate(dcfg)
+        cfg, demo = validate_demo(dcfg)
         n = cfg.learn.demo_samples
         if n < 1:
             raise ConfigError(f"learn.demo_samples: must be >= 1 to record demonstrations, got {n}")
-        out = Path(cfg.demo.out) if cfg.demo.out else \
-            runs_root() / "demos" / f"{cfg.task.name}-{cfg.demo.mode}-L{n}.npz"
+        out = Path(demo.out) if demo.out else \
+            runs_root() / "demos" / f"{cfg.task.name}-{demo.mode}-L{n}.npz"
         demos.check_out(out)
-        env = make_env(cfg, render_mode="rgb_array" if cfg.demo.mode == "human" else None)
+        env = make_env(cfg, render_mode="rgb_array" if demo.mode == "human" else None)
     except (ConfigError, DemoError) as err:
         discard_own_dir(False)
         fail(str(err))
     meta = demos.env_meta(env, cfg.task.env_id, cfg.task.kwargs)
-    chooser = demos.scripted_chooser if cfg.demo.mode == "scripted" else demos.human_chooser
+    chooser = demos.scripted_chooser if demo.mode == "scripted" else demos.human_chooser
     try:
         batch = demos.record(env, n, cfg.learn.steps, cfg.seed, chooser)
     except DemoError as err:

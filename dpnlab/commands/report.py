@@ -47,7 +47,8 @@ class Options:
 
 # ---------------------------------------------------------------------------------- arguments
 def parse_args(argv: list[str]) -> Options:
-    """``key=value`` arguments onto the ``report``/``tracking`` sections of ``conf/config.yaml``.
+    """``key=value`` arguments onto ``conf/report.yaml`` (the ``report`` section and the store's
+    ``tracking.uri``/``tracking.artifacts``, which it takes from ``conf/tracking/store.yaml``).
 
     Values are taken verbatim (an MLflow filter string is full of quotes and ``=``, which
     Hydra's override grammar would try to parse); ``report.experiment`` may repeat or hold a
@@ -87,8 +88,8 @@ def parse_args(argv: list[str]) -> Options:
 
 
 def _defaults() -> dict[str, dict]:
-    """The ``report`` and ``tracking`` sections as ``conf/config.yaml`` sets them (defaults
-    live in conf/ only), composed with Hydra's Compose API as :func:`dpnlab.cli.preflight` does."""
+    """The ``report`` and ``tracking`` sections of the report's primary config ``conf/report.yaml``
+    (defaults live in conf/ only), composed with Hydra's Compose API as :func:`dpnlab.cli.preflight` does."""
     from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
@@ -96,7 +97,7 @@ def _defaults() -> dict[str, dict]:
     GlobalHydra.instance().clear()
     try:
         with initialize_config_module(config_module="dpnlab_conf", version_base=None):
-            cfg = compose("config")
+            cfg = compose("report")
         return {k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("report", "tracking")}
     finally:
         GlobalHydra.instance().clear()
