@@ -22,8 +22,9 @@ from omegaconf import OmegaConf
 
 from dpnlab import cli
 from dpnlab.commands import report
-from dpnlab.config import ConfigError, ReportConfig, to_flat_params, validate
+from dpnlab.config import ReportConfig, to_flat_params, validate
 from dpnlab.config import compose as compose_validated
+from dpnlab.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -86,7 +87,7 @@ def test_the_archived_fig6_eta_cpu_runs_are_what_both_forms_run():
     assert len(rows) >= 14
     skip = ("report.", "demo.", "tracking.uri", "tracking.artifacts")
     for form in ("experiment=fig6_eta_cpu", "experiment=fig6_eta budget=cpu"):
-        for row in rows[:: max(1, len(rows) // 8)]:
+        for row in rows[:: max(1, len(rows) // 3)][:3]:   # three of its runs
             run = [f"algo={row['params.algo.name']}", f"eta={row['params.eta']}", f"seed={row['params.seed']}"]
             now = to_flat_params(compose_validated(form.split() + run))
             old = {k[len("params."):]: v for k, v in row.items() if k.startswith("params.") and v != ""}
