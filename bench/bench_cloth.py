@@ -35,8 +35,8 @@ if hasattr(os, "sched_setaffinity"):  # one core, as a training job would get
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
+from dpnlab_tasks.cloth.gl import GL_BACKEND
 from dpnlab_tasks.cloth.handkerchief import HandkerchiefEnv
-from dpnlab_tasks.cloth.render import GL_BACKEND
 from dpnlab_tasks.cloth.tshirt import TShirtEnv
 
 TARGET_S = 0.3

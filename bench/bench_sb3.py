@@ -174,7 +174,7 @@ def sb3_efficiency_seed(seed: int, samples: int, every: int) -> dict[str, Any]:
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from dpnlab.seed_run import episode_seed
+    from dpnlab.envs import episode_seed
     env, eval_env = reacher_env(), reacher_env()
     curve: list[tuple[int, float]] = []
 

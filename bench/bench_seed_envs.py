@@ -11,7 +11,7 @@ pickle round trip per step (~0.1 ms for an 84x84 frame), negligible beside a clo
 Writes ``runs/bench/seed_envs.json``: the numbers per round, the machine (cores, affinity,
 load average before and after, platform, MUJOCO_GL) and ``--note`` (say there whether the
 machine was busy). Worker env_fns are ``functools.partial(gym.make, ...)`` like
-``dpnlab.seed_run.make_env`` builds them, without importing torch in the workers.
+``dpnlab.envs.make_env`` builds them, without importing torch in the workers.
 """
 
 from __future__ import annotations

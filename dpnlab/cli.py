@@ -24,7 +24,8 @@ from hydra.errors import HydraException, MissingConfigException
 from omegaconf import ListConfig, OmegaConf, open_dict
 from omegaconf.errors import InterpolationResolutionError, OmegaConfBaseException
 
-from dpnlab.config import ConfigError, check_branch_keys, check_budget, validate, validate_demo
+from dpnlab.config import check_branch_keys, check_budget, validate, validate_demo
+from dpnlab.errors import ConfigError
 
 # Only what parsing and validating the user's input needs (the config, the signal guard) is
 # imported here. A command's own module (torch, MLflow, pandas under it) is imported by the

@@ -24,6 +24,7 @@ import torch
 
 from dpnlab.errors import DemoError
 from dpnlab.memory import Batch
+from dpnlab.rundir import atomic_path, writable_target
 
 FORMAT_VERSION = 1
 KEYS = ("obs", "actions", "rewards", "next_obs", "terminated")
@@ -119,30 +120,14 @@ def env_meta(env: gym.Env, env_id: str, task_kwargs: dict) -> dict:
             "obs_shape": list(env.observation_space.shape), "task": task_kwargs}
 
 
-def file_mode() -> int:
-    """The mode a plain ``open(path, "w")`` would give a new file (0o666 less the umask).
-
-    ``mkstemp`` creates its files 0600; renamed into place they would keep that, and a team
-    sharing a run or a demo folder could not read each other's files."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 def check_out(path: Path) -> None:
     """:class:`DemoError` unless ``path`` can be written: checked before a person starts typing."""
     path = Path(path)
     if path.is_dir():
         raise DemoError(f"demo.out {path}: is a directory; give a file name, e.g. {path / 'demo.npz'}")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise DemoError(f"demo.out {path}: exists and is not writable")
-    parent = path.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise DemoError(f"demo.out {path}: {parent} is a file, not a folder")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise DemoError(f"demo.out {path}: cannot create files in {parent} (permission denied)")
+    why = writable_target(path)
+    if why:
+        raise DemoError(f"demo.out {path}: {why}")
 
 
 def save_or_fallback(path: Path, batch: Batch, meta: dict, fallback_dir: Path) -> tuple[Path, str | None]:
@@ -167,18 +152,10 @@ def save_or_fallback(path: Path, batch: Batch, meta: dict, fallback_dir: Path) -
 def save(path: Path, batch: Batch, meta: dict) -> Path:
     """Write atomically (temp file in the same folder, then rename): never a half file."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    try:
-        os.fchmod(fd, file_mode())
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, obs=batch.obs.numpy(), actions=batch.actions.numpy(),
-                                rewards=batch.rewards.numpy(), next_obs=batch.next_obs.numpy(),
-                                terminated=batch.terminated.numpy(), meta=np.array(json.dumps(meta)))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path, suffix=".npz.tmp") as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, obs=batch.obs.numpy(), actions=batch.actions.numpy(),
+                            rewards=batch.rewards.numpy(), next_obs=batch.next_obs.numpy(),
+                            terminated=batch.terminated.numpy(), meta=np.array(json.dumps(meta)))
     return path
 
 

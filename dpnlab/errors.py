@@ -1,8 +1,7 @@
 """The exceptions that cross layers: each names one way a run or a command ends early.
 
 The lowest layer of dpnlab (it imports nothing of ours), so any module may raise or catch them;
-the modules that own the situation re-export theirs (``dpnlab.config.ConfigError``,
-``dpnlab.metrics.Diverged``, ``dpnlab.demos.DemoError``, ``dpnlab.jobs.ending.RunBusy``).
+every module imports them from here.
 """
 
 from __future__ import annotations

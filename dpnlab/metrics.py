@@ -18,7 +18,7 @@ import math
 import torch
 
 from dpnlab import targets
-from dpnlab.errors import Diverged  # noqa: F401  (re-exported: raised here)
+from dpnlab.errors import Diverged
 from dpnlab.memory import Memory
 
 #: what an env reports in ``info`` at an episode's last step (tasks/: reacher, cloth) → the

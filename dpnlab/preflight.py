@@ -21,9 +21,10 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
-from dpnlab.config import Config, ConfigError, gl_error
+from dpnlab.config import Config, gl_error
 from dpnlab.envs import make_env
-from dpnlab.errors import size_text
+from dpnlab.errors import ConfigError, size_text
+from dpnlab.rundir import writable_target
 from dpnlab.store.tracking import default_uri, runs_root, sqlite_path
 
 PROBE_SECONDS = 3.0           # one try at a tracking server (MLflow itself retries for minutes)
@@ -108,21 +109,6 @@ def check_memory(cfg: Config, obs_shape: tuple[int, ...] | None) -> None:
         raise ConfigError(f"{key}: D needs {size_text(need)} "
                           f"({per}{capacity} transitions × 2 × {math.prod(obs_shape)} B), "
                           f"more than the {size_text(have)} of memory available, got {capacity}")
-
-
-def writable_target(path: Path) -> str | None:
-    """Why ``path`` (a file or folder to be created) cannot be written, or None."""
-    path = Path(path).expanduser()
-    if path.exists():
-        return None if os.access(path, os.W_OK) else "not writable"
-    parent = path.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        return f"{parent} is a file, not a folder"
-    if not os.access(parent, os.W_OK | os.X_OK):
-        return f"{parent} is not writable"
-    return None
 
 
 def check_store(uri: str | None) -> None:

@@ -13,7 +13,6 @@ import logging
 import math
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,18 +23,19 @@ from omegaconf import OmegaConf
 
 from dpnlab import demos, diagnostics
 from dpnlab.agents import agent_class
-from dpnlab.config import Config, ConfigError
-from dpnlab.envs import episode_seed, make_env, resolve_device  # noqa: F401  (re-exported: the run's env)
+from dpnlab.config import Config
+from dpnlab.envs import make_env, play_greedy, resolve_device, strip_seed
+from dpnlab.errors import ConfigError, Diverged
 from dpnlab.eval_set import evaluation_set
 from dpnlab.memory import Memory
-from dpnlab.metrics import Diverged, check_divergence, iteration_metrics, outcome_metrics
+from dpnlab.metrics import check_divergence, iteration_metrics, outcome_metrics
+from dpnlab.rundir import CHECKPOINT, atomic_path, kept_name
 from dpnlab.seeds.group import Group
 from dpnlab.seeds.precision import cpu_float_mode, resolve_precision, resolve_stack
 from dpnlab.seeds.stacked import stackable
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = 1
 CHECKPOINT_KEYS = ("format", "algo", "env_id", "config", "n_actions", "run_id", "agent", "memory", "loop")
 
@@ -184,19 +184,7 @@ class Run:
     def greedy_frames(self) -> list[np.ndarray]:
         """Frames (render_mode rgb_array) of one greedy episode, reset frame first, for the
         rollout strip (Figs. 8, 10)."""
-        env = make_env(self.cfg, render_mode="rgb_array")
-        frames = []
-        try:
-            obs, _ = env.reset(seed=episode_seed(self.cfg.seed, 2, 0))
-            frames.append(env.render())
-            for _ in range(self.cfg.learn.steps):
-                obs, _, term, trunc, _ = env.step(self.agent.act(obs, greedy=True))
-                frames.append(env.render())
-                if term or trunc:
-                    break
-        finally:
-            env.close()
-        return frames
+        return play_greedy(self.cfg, self.agent, strip_seed(self.cfg)).frames
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self, run_id: str | None) -> dict:
@@ -211,16 +199,8 @@ class Run:
         """Atomic: written to a temp file in the same folder, then renamed over the old one.
         With ``keep_checkpoints`` the file of a completed iteration i is also kept as
         ``checkpoint-<i>.pt`` (:func:`keep_copy`), for ``branch=`` to start from any iteration."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".pt.tmp")
-        os.fchmod(fd, demos.file_mode())   # the user's umask, not mkstemp's 0600: runs are shared
-        os.close(fd)
-        try:
+        with atomic_path(path, suffix=".pt.tmp") as tmp:
             torch.save(self.state_dict(run_id), tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
         if self.cfg.keep_checkpoints and self.state.iteration > 0:
             keep_copy(path, self.state.iteration)
         return path
@@ -231,11 +211,6 @@ class Run:
         self.state = LoopState(**state["loop"])
         self.init_loss = state["init_loss"]
         torch.set_rng_state(state["torch_rng"])
-
-
-def kept_name(iteration: int) -> str:
-    """The kept checkpoint of a completed iteration (``keep_checkpoints``)."""
-    return f"checkpoint-{iteration}.pt"
 
 
 def keep_copy(path: Path, iteration: int) -> Path:

@@ -49,7 +49,7 @@ def test_works_when_mujoco_was_imported_first():
 
 def test_failure_names_the_packages(monkeypatch):
     import mujoco
-    from dpnlab_tasks.cloth import render
+    from dpnlab_tasks.cloth import gl, render
     from dpnlab_tasks.cloth.scene import handkerchief_scene
 
     def broken(*a, **k):
@@ -60,5 +60,5 @@ def test_failure_names_the_packages(monkeypatch):
     model = mujoco.MjModel.from_xml_string(spec.xml)
     zeros = [0] * len(spec.elements)
     r = render.ClothRenderer(model, spec.elements, zeros, zeros)
-    with pytest.raises(render.GLBackendError, match="apt-get install"):
+    with pytest.raises(gl.GLBackendError, match="apt-get install"):
         r.render(mujoco.MjData(model), 84)

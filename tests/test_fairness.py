@@ -14,8 +14,9 @@ import torch
 from conftest import error_lines, run_cli, run_count
 
 from dpnlab.config import compose
+from dpnlab.errors import Diverged
 from dpnlab.jobs.group_job import seed_config
-from dpnlab.metrics import Diverged, episode_outcome, outcome_metrics
+from dpnlab.metrics import episode_outcome, outcome_metrics
 from dpnlab.seed_run import Run
 from dpnlab.seeds.group import Group
 

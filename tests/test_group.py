@@ -25,8 +25,8 @@ from mlflow.tracking import MlflowClient
 from test_cli import run_inproc
 
 from dpnlab.config import compose
+from dpnlab.errors import Diverged
 from dpnlab.jobs.group_job import seed_config
-from dpnlab.metrics import Diverged
 from dpnlab.seed_run import Run
 from dpnlab.seeds import precision
 from dpnlab.seeds.group import Group
@@ -145,7 +145,7 @@ def _l2(a: torch.nn.Module, b: torch.nn.Module) -> float:
 
 
 def test_bf16_is_refused_where_there_is_no_stacked_update(tmp_path):
-    from dpnlab.config import ConfigError
+    from dpnlab.errors import ConfigError
     cfg = compose([*BASE, "algo=dqn", "learn.precision=bf16"])
     with pytest.raises(ConfigError, match=r"learn.precision: bf16 .*update_every=step"):
         Run(cfg, tmp_path)
@@ -301,7 +301,7 @@ def test_a_diverged_seed_stops_alone_side_by_side(tmp_path):
 def test_parallel_seeds_choice():
     """auto: min(S, threads) on a CPU when the update is seed by seed; 1 when it is stacked or
     on CUDA; a number is capped at S. A bad value is one line naming the key."""
-    from dpnlab.config import ConfigError
+    from dpnlab.errors import ConfigError
     from dpnlab.seeds.precision import resolve_parallel
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     assert resolve_parallel("auto", cpu, 4, 2, False) == 2

@@ -40,7 +40,8 @@ import numpy as np
 import pytest
 
 from dpnlab.config import validate
-from dpnlab.seed_run import Run, episode_seed
+from dpnlab.envs import episode_seed
+from dpnlab.seed_run import Run
 
 SMALL_BUDGET = ["learn.memory=150", "learn.epochs=5", "learn.lr=1e-3"]
 MARGIN = 0.02          # per-step reward; measured margins are 0.04-0.10

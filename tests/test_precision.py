@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dpnlab.config import ConfigError
+from dpnlab.errors import ConfigError
 from dpnlab.seeds import precision
 
 CPU = torch.device("cpu")

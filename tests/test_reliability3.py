@@ -198,7 +198,7 @@ def test_a_signal_inside_mlflow_code_outside_the_tracker_is_held_until_it_return
 
 def test_a_stop_inside_a_tracker_call_is_raised_when_the_call_returns(tmp_path):
     from dpnlab.jobs import ending
-    from dpnlab.store.tracking import store_call
+    from dpnlab.store.held_stops import store_call
     with ending.signal_handlers():
         with pytest.raises(ending.Interrupted):
             with store_call():
@@ -286,8 +286,8 @@ def test_a_seed_diverging_at_its_checkpoint_stops_alone(tmp_path, monkeypatch, o
     """A Diverged raised in the phases after Algorithm 2 or an iteration (the checkpoint) for
     seed 1 ends seed 1 alone (it ended the whole group: every seed's guard saw it)."""
     from dpnlab import seed_run
+    from dpnlab.errors import Diverged
     from dpnlab.jobs.group_job import train_group
-    from dpnlab.metrics import Diverged
     monkeypatch.chdir(tmp_path)
     real = seed_run.Run.save_checkpoint
     at = 0 if where == "initialisation" else 1
@@ -418,8 +418,8 @@ def test_a_stop_before_the_group_runs_exist_leaves_no_dirs(tmp_path, capsys, mon
 # ------------------------------------------------------------------------------ 8. group resume
 def test_group_resume_leaves_a_diverged_seed_ended_and_says_so(tmp_path, capsys, monkeypatch):
     from dpnlab import seed_run
+    from dpnlab.errors import Diverged
     from dpnlab.jobs.group_job import train_group
-    from dpnlab.metrics import Diverged
     monkeypatch.chdir(tmp_path)
     real = seed_run.Run.save_checkpoint
 

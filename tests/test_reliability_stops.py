@@ -106,7 +106,8 @@ def test_three_runs_started_in_one_second_twice_all_finish(tmp_path):
 
 
 def test_the_clean_up_of_a_refused_run_never_removes_a_dir_a_live_run_holds(tmp_path, monkeypatch):
-    from dpnlab.jobs.ending import LOCK, discard_hydra_dir
+    from dpnlab.jobs.ending import discard_hydra_dir
+    from dpnlab.rundir import LOCK
     monkeypatch.chdir(tmp_path)
     shared = tmp_path / "runs" / "hydra" / "d" / "shared"
     (shared / ".hydra").mkdir(parents=True)

@@ -20,7 +20,8 @@ from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 
 from dpnlab.commands import report
-from dpnlab.reporting.plots import draw_bellman, draw_curves, draw_epochs, draw_eta, summarize
+from dpnlab.reporting.aggregate import summarize
+from dpnlab.reporting.plots import draw_bellman, draw_curves, draw_epochs, draw_eta
 
 STEPS = [150, 300, 450]
 NOTE = "CPU size: U=10 instead of 80, 3 seeds"
@@ -252,7 +253,7 @@ def test_report_by_splits_groups_and_lines_share_colour_by_algo():
     """``report.by``: runs of one algorithm that differ in a param become separate groups; in
     the curves, an algorithm keeps one colour, solid with demos and dashed without."""
     from dpnlab.commands.report import split_by
-    from dpnlab.config import ConfigError
+    from dpnlab.errors import ConfigError
     runs = pd.DataFrame({"run_id": ["a", "b", "c", "d"], "task": "reacher", "n_dof": 5.0, "algo": "ddpn",
                          "init": ["none", "none", "none", "demo"], "eta": 1.0, "state": "finished",
                          "note": None, "params.learn.gamma": ["0.9", "0.99", "0.99", "0.99"]})

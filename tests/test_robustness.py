@@ -295,7 +295,8 @@ def test_files_dpnlab_writes_get_the_users_umask(tmp_path):
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root reads any file")
 def test_an_unreadable_demo_file_is_not_called_corrupt(tmp_path):
-    from dpnlab.demos import DemoError, load
+    from dpnlab.demos import load
+    from dpnlab.errors import DemoError
     f = tmp_path / "d.npz"
     f.write_bytes(b"x")
     f.chmod(0)
@@ -304,7 +305,8 @@ def test_an_unreadable_demo_file_is_not_called_corrupt(tmp_path):
 
 
 def test_a_demo_file_that_is_a_directory_is_not_called_missing(tmp_path):
-    from dpnlab.demos import DemoError, load
+    from dpnlab.demos import load
+    from dpnlab.errors import DemoError
     with pytest.raises(DemoError, match="is a directory"):
         load(tmp_path, {})
 

@@ -76,7 +76,7 @@ def loaded(trained):
 
 def replay(cfg, reset_seed: int, actions: list[int]):
     """The episode again in a fresh env: observations before each action, renders, rewards."""
-    from dpnlab.seed_run import make_env
+    from dpnlab.envs import make_env
     env = make_env(cfg, render_mode="rgb_array")
     obs, _ = env.reset(seed=reset_seed)
     observations, renders, rewards = [], [env.render()], []
@@ -91,7 +91,7 @@ def replay(cfg, reset_seed: int, actions: list[int]):
 
 # ------------------------------------------------------------------------------- rollout
 def test_rollout_replays_the_greedy_episode_with_the_envs_rewards(trained, rolled, loaded):
-    from dpnlab.seed_run import episode_seed
+    from dpnlab.envs import episode_seed
     record = json.loads((rolled.out / "rollout.json").read_text())
     assert record["run_id"] == trained.run_id
     assert record["reset_seed"] == episode_seed(loaded.cfg.seed, 2, 0)   # the strip `train` logs
@@ -105,14 +105,14 @@ def test_rollout_replays_the_greedy_episode_with_the_envs_rewards(trained, rolle
 
 
 def _tiles_of(strip: np.ndarray, n: int, th: int, tw: int) -> list[np.ndarray]:
-    from dpnlab.commands.rollout import STRIP_GAP
+    from dpnlab.pictures.strips import STRIP_GAP
     assert strip.shape[1] == n * tw + (n - 1) * STRIP_GAP and strip.shape[0] > th
     top = strip.shape[0] - th
     return [strip[top:, k * (tw + STRIP_GAP):k * (tw + STRIP_GAP) + tw] for k in range(n)]
 
 
 def test_strip_shows_each_frame_with_its_env_reward(rolled, loaded):
-    from dpnlab.commands.rollout import annotate, frame_label
+    from dpnlab.pictures.strips import annotate, frame_label
     record = json.loads((rolled.out / "rollout.json").read_text())
     _, renders, rewards = replay(loaded.cfg, record["reset_seed"], record["actions"])
     tiles = [annotate(f, frame_label(k, rewards[k - 1] if k else None)) for k, f in enumerate(renders)]
@@ -150,7 +150,7 @@ def test_a_long_episode_strip_keeps_12_frames_spread_evenly_labelled_with_their_
 
 
 def test_gif_has_one_frame_per_step_each_labelled(rolled, loaded):
-    from dpnlab.commands.rollout import annotate, frame_label
+    from dpnlab.pictures.strips import annotate, frame_label
     record = json.loads((rolled.out / "rollout.json").read_text())
     _, renders, rewards = replay(loaded.cfg, record["reset_seed"], record["actions"])
     gif = Image.open(rolled.out / "rollout.gif")
@@ -201,7 +201,7 @@ def test_gradcam_images_have_the_observations_size(gradcammed):
 
 def two_observations(cfg) -> list[np.ndarray]:
     """The start pose and the arm after ten large turns of joint 0 (action 0: Δ = −0.0875)."""
-    from dpnlab.seed_run import make_env
+    from dpnlab.envs import make_env
     env = make_env(cfg)
     first, _ = env.reset(seed=0)
     obs = first
@@ -213,7 +213,7 @@ def two_observations(cfg) -> list[np.ndarray]:
 
 
 def test_gradcam_content_depends_on_the_input_and_the_action(loaded):
-    from dpnlab.commands.rollout import gradcam_maps
+    from dpnlab.pictures.gradcam import gradcam_maps
     net = loaded.agent.net
     a, b = two_observations(loaded.cfg)
     action = loaded.agent.act(a, greedy=True)
@@ -233,7 +233,7 @@ def test_gradcam_imports_no_torchvision_leftover():
     """The stub that stands in for torchvision while pytorch_grad_cam imports is gone after."""
     import sys
 
-    from dpnlab.commands.rollout import import_gradcam
+    from dpnlab.pictures.gradcam import import_gradcam
     GradCAM, Target, show = import_gradcam()
     assert callable(GradCAM) and callable(Target) and callable(show)
     tv = sys.modules.get("torchvision")

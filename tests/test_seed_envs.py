@@ -2,8 +2,8 @@
 
 Worker processes are spawned, so each pool costs an interpreter start per env; most pools use
 ``functools.partial(gym.make, ...)`` (the child imports gymnasium and the env package only), one
-the lead's real ``functools.partial(dpnlab.seed_run.make_env, cfg)`` (the child imports dpnlab.seed_run,
-torch included: the slow start). References are always built with ``dpnlab.seed_run.make_env``.
+the lead's real ``functools.partial(dpnlab.envs.make_env, cfg)`` (the child imports dpnlab.envs,
+torch included: the slow start). References are always built with ``dpnlab.envs.make_env``.
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def cloth_cfg():
 
 def test_wants_processes(cloth_cfg):
     from dpnlab.config import compose
-    from dpnlab.seed_run import make_env
+    from dpnlab.envs import make_env
 
     reacher = make_env(compose(["task=reacher", "threads=1"]))
     cloth = make_env(cloth_cfg)
@@ -125,13 +125,13 @@ def test_wants_processes(cloth_cfg):
 
 
 def cloth_fn(cfg):
-    """``dpnlab.seed_run.make_env(cfg)`` without importing torch in the worker: the same gym.make."""
+    """``dpnlab.envs.make_env(cfg)`` without importing torch in the worker: the same gym.make."""
     return functools.partial(gym.make, "dpnlab_tasks:" + cfg.task.env_id, max_episode_steps=cfg.learn.steps,
                              disable_env_checker=True, **cfg.task.kwargs)
 
 
 def test_cloth_in_process_and_processes_match_direct(cloth_cfg):
-    from dpnlab.seed_run import make_env
+    from dpnlab.envs import make_env
 
     ref = functools.partial(make_env, cloth_cfg)
     with SeedEnvs([ref], processes=False) as envs:
@@ -144,10 +144,10 @@ def test_cloth_in_process_and_processes_match_direct(cloth_cfg):
 
 
 def test_make_env_partial_works_in_a_worker():
-    """The lead's env_fn, ``functools.partial(dpnlab.seed_run.make_env, cfg)``: the Config pickles,
-    the spawned worker imports dpnlab.seed_run (torch too: the slowest start here) and matches."""
+    """The lead's env_fn, ``functools.partial(dpnlab.envs.make_env, cfg)``: the Config pickles,
+    the spawned worker imports dpnlab.envs (torch too: the slowest start here) and matches."""
     from dpnlab.config import compose
-    from dpnlab.seed_run import make_env
+    from dpnlab.envs import make_env
 
     fn = functools.partial(make_env, compose(["task=reacher", "threads=1", "learn.steps=4"]))
     with SeedEnvs([fn], processes=True) as envs:

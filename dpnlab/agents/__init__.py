@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 
-from dpnlab.config import ConfigError
+from dpnlab.errors import ConfigError
 
 
 def agent_class(family: str):

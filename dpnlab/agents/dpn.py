@@ -18,8 +18,8 @@ import torch
 
 from dpnlab import diagnostics, targets
 from dpnlab.agents import dqn
+from dpnlab.errors import Diverged
 from dpnlab.memory import Batch
-from dpnlab.metrics import Diverged
 
 
 class Agent(dqn.Agent):

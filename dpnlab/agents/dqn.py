@@ -25,8 +25,9 @@ import torch.nn.functional as F
 
 from dpnlab import diagnostics, targets
 from dpnlab.agents import schedule
+from dpnlab.errors import Diverged
 from dpnlab.memory import Batch, Memory
-from dpnlab.metrics import Diverged, backup_error
+from dpnlab.metrics import backup_error
 from dpnlab.nets import ImageNet
 
 SIGNAL_CHUNK = 512  # rows per no-grad forward pass when computing the signals for all of D

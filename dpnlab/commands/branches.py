@@ -30,9 +30,11 @@ from pathlib import Path
 import pandas as pd
 
 from dpnlab import console
-from dpnlab.config import Config, ConfigError, key_values, to_flat_params
+from dpnlab.config import Config, key_values, to_flat_params
 from dpnlab.diagnostics import PREFIX
+from dpnlab.errors import ConfigError
 from dpnlab.jobs.branch import BRANCH_ITERATION, BRANCH_OF, BRANCH_SAMPLES
+from dpnlab.rundir import JOB
 from dpnlab.store import lookup
 from dpnlab.store.tracking import default_uri, open_store, runs_root
 
@@ -51,7 +53,7 @@ def _source(target: str, uri: str | None) -> tuple[str, str]:
     """(run id, store URI) of the source named by its run id, its run dir or a file in it."""
     path = Path(target)
     if path.exists():
-        job = (path if path.is_dir() else path.parent) / lookup.JOB
+        job = (path if path.is_dir() else path.parent) / JOB
         try:
             meta = json.loads(job.read_text())
             run_id = meta["run_id"]

@@ -14,28 +14,22 @@ Bad input: one line, exit 2, nothing written.
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import pandas as pd
 
 from dpnlab import console
 from dpnlab.commands import report
-from dpnlab.config import ConfigError
+from dpnlab.errors import ConfigError
 from dpnlab.reporting import claim_rules, claims
 from dpnlab.reporting.aggregate import FINAL_K, GROUP, claim_summary
+from dpnlab.rundir import stamped_dir
 from dpnlab.store import archive
 from dpnlab.store.tracking import runs_root
 
 
 def _out_dir(out: str | None) -> Path:
-    if out:
-        return Path(out)
-    base = runs_root() / "claims" / time.strftime("%Y%m%d-%H%M%S")
-    path, n = base, 1
-    while path.exists():
-        path, n = base.with_name(f"{base.name}-{n}"), n + 1
-    return path
+    return Path(out) if out else stamped_dir(runs_root() / "claims")
 
 
 def markdown(table: pd.DataFrame, selection: dict[str, str]) -> str:

@@ -7,9 +7,9 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from dpnlab import demos
-from dpnlab.config import ConfigError, validate_demo
-from dpnlab.demos import DemoError
+from dpnlab.config import validate_demo
 from dpnlab.envs import make_env
+from dpnlab.errors import ConfigError, DemoError
 from dpnlab.jobs.ending import discard_own_dir
 from dpnlab.jobs.job_info import JobState, fail
 from dpnlab.store.tracking import runs_root

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from dpnlab import console
-from dpnlab.config import ConfigError
+from dpnlab.errors import ConfigError
 from dpnlab.store import archive
 from dpnlab.store.tracking import resolve_uri, sqlite_path
 

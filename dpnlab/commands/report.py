@@ -16,16 +16,17 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dpnlab import console
-from dpnlab.config import ConfigError, ReportConfig, key_values
+from dpnlab.config import ReportConfig, key_values
+from dpnlab.errors import ConfigError
 from dpnlab.reporting import aggregate
 from dpnlab.reporting.aggregate import METRIC_KEYS, summarize
 from dpnlab.reporting.plots import FIGURES, notes
+from dpnlab.rundir import existing_parent, stamped_dir
 from dpnlab.store import archive
 from dpnlab.store.lookup import read_parent
 from dpnlab.store.tracking import Tracker, default_uri, git_commit, runs_root, sqlite_path
@@ -243,15 +244,13 @@ def check_out(out: Path) -> None:
     otherwise, before anything is written or loaded."""
     if out.exists() and not out.is_dir():
         raise ConfigError(f"report.out: {out} exists and is not a folder")
-    parent = out
-    while not parent.exists():
-        parent = parent.parent
+    parent = existing_parent(out)
     if not parent.is_dir():
         raise ConfigError(f"report.out: {parent} is not a folder (in {out})")
     if not out.exists():
         try:   # a probe that leaves nothing behind: mkdir then rmdir the topmost missing folder
             top = out
-            while not top.parent.exists():
+            while top.parent != parent:
                 top = top.parent
             top.mkdir()
             top.rmdir()
@@ -261,13 +260,7 @@ def check_out(out: Path) -> None:
 
 # ---------------------------------------------------------------------------------- output
 def _out_dir(cfg: ReportConfig) -> Path:
-    if cfg.out:
-        return Path(cfg.out)
-    base = runs_root() / "reports" / time.strftime("%Y%m%d-%H%M%S")
-    out, n = base, 1
-    while out.exists():
-        out, n = base.with_name(f"{base.name}-{n}"), n + 1
-    return out
+    return Path(cfg.out) if cfg.out else stamped_dir(runs_root() / "reports")
 
 
 def selection_text(opts: Options) -> dict[str, str]:

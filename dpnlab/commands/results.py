@@ -32,7 +32,7 @@ import pandas as pd
 
 from dpnlab.commands import claims as claims_cmd
 from dpnlab.commands import report
-from dpnlab.config import ConfigError
+from dpnlab.errors import ConfigError
 from dpnlab.reporting import results_page
 from dpnlab.reporting.aggregate import summarize
 from dpnlab.store import archive

@@ -23,37 +23,32 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from dpnlab.agents import agent_class
-from dpnlab.config import Config, ConfigError, key_values
-from dpnlab.envs import episode_seed, make_env, resolve_device
-from dpnlab.pictures.gradcam import (  # noqa: F401  (import_gradcam: the tests reach it from here)
+from dpnlab.config import Config, key_values
+from dpnlab.envs import Episode, make_env, play_greedy, resolve_device, strip_seed
+from dpnlab.errors import ConfigError, InputError
+from dpnlab.pictures.gradcam import (
     DEFAULT_TARGET,
     TARGETS,
-    InputError,
-    cam_layer,
     gradcam_maps,
-    import_gradcam,
-    last_conv,
     overlay,
 )
-from dpnlab.pictures.strips import (  # noqa: F401  (the pictures' names, reached from here by the tests and callers)
+from dpnlab.pictures.strips import (
     GIF_MS,
-    STRIP_GAP,
     annotate,
     frame_label,
     run_title,
     save_gif,
     save_png,
-    save_strip,
     strip_image,
     strip_steps,
 )
-from dpnlab.preflight import writable_target
+from dpnlab.rundir import CHECKPOINT, GROUP, JOB, ROLLOUT, SEED_DIRS, writable_target
 from dpnlab.seeds.precision import cpu_float_mode
 from dpnlab.store import lookup
 from dpnlab.store.tracking import Tracker, default_uri, sqlite_path
@@ -116,7 +111,7 @@ def load_run(target: str, uri: str | None = None) -> Loaded:
     if not run_id:
         raise InputError(f"run: checkpoint {state['path']} names no MLflow run")
     if uri is None:
-        job = run_dir / "job.json"
+        job = run_dir / JOB
         try:
             uri = json.loads(job.read_text()).get("tracking_uri") if job.is_file() else None
         except (OSError, ValueError):
@@ -136,12 +131,12 @@ def load_run(target: str, uri: str | None = None) -> Loaded:
 def _refuse_group(path: Path) -> None:
     """A group job's dir (``seeds=[...]``: ``group.json`` and one ``seed<s>/`` per seed) holds no
     checkpoint of its own: name the seeds' dirs it holds, one of which is the run to show."""
-    if not path.is_dir() or (path / "checkpoint.pt").is_file():
+    if not path.is_dir() or (path / CHECKPOINT).is_file():
         return
     try:
-        dirs = [str(d) for d in json.loads((path / "group.json").read_text())["dirs"]]
+        dirs = [str(d) for d in json.loads((path / GROUP).read_text())["dirs"]]
     except (OSError, ValueError, KeyError, TypeError):
-        dirs = [d.name for d in path.glob("seed*") if d.is_dir() and d.name[4:].isdigit()]
+        dirs = [d.name for d in path.glob(SEED_DIRS) if d.is_dir() and d.name[4:].isdigit()]
     dirs = sorted(dirs, key=lambda d: (len(d), d))
     if dirs:
         raise InputError(f"run: {path} is a group of seeds, one run per seed dir ({', '.join(d + '/' for d in dirs)}): "
@@ -168,45 +163,6 @@ def build_agent(cfg: Config, state: dict):
     return agent
 
 
-# ---------------------------------------------------------------------------- the episode
-@dataclass
-class Episode:
-    """One greedy episode: ``frames[k]`` is the picture after k steps (frames[0]: the reset),
-    ``observations[k]`` what the agent saw before action ``actions[k]``, which paid ``rewards[k]``."""
-    seed: int
-    frames: list[np.ndarray] = field(default_factory=list)
-    observations: list[np.ndarray] = field(default_factory=list)
-    actions: list[int] = field(default_factory=list)
-    rewards: list[float] = field(default_factory=list)
-
-
-def episode_seed_for(cfg: Config, seed: int | None) -> int:
-    """The reset seed: by default that of the strip ``dpnlab train`` logs (stream 2 of the run's
-    seed), so the two show the same episode; ``seed=N`` replaces the run's seed in it."""
-    return episode_seed(cfg.seed if seed is None else seed, 2, 0)
-
-
-def play_greedy(cfg: Config, agent, seed: int) -> Episode:
-    """At most T greedy steps (``render_mode="rgb_array"``), recording frames, inputs, actions, rewards."""
-    env = make_env(cfg, render_mode="rgb_array")
-    ep = Episode(seed=seed)
-    try:
-        obs, _ = env.reset(seed=seed)
-        ep.frames.append(np.asarray(env.render()))
-        for _ in range(cfg.learn.steps):
-            a = int(agent.act(obs, greedy=True))
-            ep.observations.append(np.asarray(obs))
-            obs, r, term, trunc, _ = env.step(a)
-            ep.actions.append(a)
-            ep.rewards.append(float(r))
-            ep.frames.append(np.asarray(env.render()))
-            if term or trunc:
-                break
-    finally:
-        env.close()
-    return ep
-
-
 # ---------------------------------------------------------------------------- commands
 def _prepare(argv: Sequence[str], keys: Sequence[str]) -> tuple[dict[str, str], Loaded, Path]:
     args = parse_args(argv, keys)
@@ -219,7 +175,7 @@ def _prepare(argv: Sequence[str], keys: Sequence[str]) -> tuple[dict[str, str], 
             resolve_device(args["device"])
         except (ConfigError, RuntimeError) as err:
             raise InputError(f"device: {err}".replace("device: device: ", "device: ")) from None
-    out = Path(args["out"]).resolve() if args.get("out") else loaded.run_dir / "rollout"
+    out = Path(args["out"]).resolve() if args.get("out") else loaded.run_dir / ROLLOUT
     if out.exists() and not out.is_dir():
         raise InputError(f"out: {out} exists and is not a directory")
     why = writable_target(out)
@@ -243,7 +199,7 @@ def _command(argv: Sequence[str], body, keys: Sequence[str]) -> int:
     try:
         args, loaded, out = _prepare(argv, keys)
         agent = build_agent(loaded.cfg, loaded.state)
-        seed = episode_seed_for(loaded.cfg, int(args["seed"]) if "seed" in args else None)
+        seed = strip_seed(loaded.cfg, int(args["seed"]) if "seed" in args else None)
         episode = play_greedy(loaded.cfg, agent, seed)
         files = body(args, loaded, agent, episode, out)
     except (InputError, ConfigError) as err:
@@ -284,7 +240,7 @@ def _gradcam(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path
     maps = gradcam_maps(agent.net, ep.observations, ep.actions, target)
     blank = int((maps.max(axis=(1, 2)) <= 0).sum())
     if blank:
-        hint = " (try target=margin: see dpnlab.commands.rollout.ActionMargin)" if target == "action" else ""
+        hint = " (try target=margin: see dpnlab.pictures.gradcam.ActionMargin)" if target == "action" else ""
         print(f"dpnlab: warning: the Grad-CAM map is zero everywhere on {blank} of {len(maps)} steps: "
               f"no positive evidence for the chosen action{hint}", file=sys.stderr)
     overlays = [overlay(o, m) for o, m in zip(ep.observations, maps)]
@@ -317,5 +273,6 @@ def main(argv: list[str]) -> int:
 def gradcam_main(argv: list[str]) -> int:
     """``dpnlab gradcam run=... [target=margin|action] [tracking.uri=] [seed=] [out=] [frames=12]
     [threads=] [device=]``: one overlay PNG per step at the observation's size, a grid of ``frames`` of
-    them, the maps (npz). The layer is the net's last conv, after its ReLU (:func:`cam_layer`)."""
+    them, the maps (npz). The layer is the net's last conv, after its ReLU
+    (:func:`dpnlab.pictures.gradcam.cam_layer`)."""
     return _command(argv, _gradcam, GRADCAM_KEYS)

@@ -14,7 +14,6 @@ import json
 import logging
 import os
 import re
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +21,9 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from dpnlab import console
-from dpnlab.jobs.job_info import JOB, PARENT, SUMMARY, read_parent
+from dpnlab.environ import set_environ
+from dpnlab.rundir import HYDRA, JOB, PARENT, SEED_DIRS, SUMMARY
+from dpnlab.store.lookup import read_parent
 from dpnlab.store.tracking import Tracker, git_commit
 
 log = logging.getLogger("dpnlab")
@@ -52,7 +53,7 @@ def report_sweep(sweep_dir: Path, interrupted: bool = False) -> list[dict]:
     """Print the sweep table from the job dirs; mark killed jobs' runs; count the failures.
     ``interrupted``: the sweep itself was stopped (its parent run ends KILLED)."""
     rows = []
-    for job_dir in sorted((d for d in sweep_dir.glob("*") if (d / ".hydra").is_dir()),
+    for job_dir in sorted((d for d in sweep_dir.glob("*") if (d / HYDRA).is_dir()),
                           key=lambda d: (len(d.name), d.name)):
         summary, started = job_dir / SUMMARY, job_dir / JOB
         try:
@@ -60,7 +61,7 @@ def report_sweep(sweep_dir: Path, interrupted: bool = False) -> list[dict]:
         except (OSError, json.JSONDecodeError):
             row = {"status": "unreadable"}
         if row["status"] == "killed":   # a single run's job.json, or each seed's of a group
-            for job in [started, *sorted(job_dir.glob(f"seed*/{JOB}"))]:
+            for job in [started, *sorted(job_dir.glob(f"{SEED_DIRS}/{JOB}"))]:
                 if job.is_file():
                     _mark_killed(json.loads(job.read_text()))
         job_cfg = _job_config(job_dir)
@@ -80,7 +81,7 @@ def report_sweep(sweep_dir: Path, interrupted: bool = False) -> list[dict]:
 def _job_config(job_dir: Path) -> DictConfig | None:
     """The job's composed config (``.hydra/config.yaml``), or None when it cannot be read."""
     try:
-        return OmegaConf.load(job_dir / ".hydra" / "config.yaml")
+        return OmegaConf.load(job_dir / HYDRA / "config.yaml")
     except Exception:
         return None
 
@@ -135,7 +136,7 @@ def finish_parent(sweep_dir: Path, rows: list[dict], interrupted: bool = False) 
         counts[f"jobs_{status}"] = float(sum(r.get("status") == status for r in rows))
     ok = all(r.get("status") == "finished" for r in rows) and len(rows) > 0
     # a single run writes <job>/job.json, a seed group <job>/seed<s>/job.json
-    made_runs = any((d / JOB).is_file() or any(d.glob(f"seed*/{JOB}")) for d in sweep_dir.glob("*"))
+    made_runs = any((d / JOB).is_file() or any(d.glob(f"{SEED_DIRS}/{JOB}")) for d in sweep_dir.glob("*"))
     try:
         t = Tracker(parent["tracking_uri"], parent.get("experiment", "unused"))
         t.run_id = parent["run_id"]
@@ -155,19 +156,12 @@ def finish_parent(sweep_dir: Path, rows: list[dict], interrupted: bool = False) 
         log.warning("could not end the sweep's parent run %s: %s", parent.get("run_id"), err)
 
 
-@contextlib.contextmanager
-def _quick_http() -> Iterator[None]:
+def _quick_http() -> contextlib.AbstractContextManager[None]:
     """Fail fast on an unreachable tracking server (MLflow retries for minutes by default):
-    the parent run is a convenience, and the jobs report an unreachable store themselves."""
+    the parent run is a convenience, and the jobs report an unreachable store themselves.
+    A value the user set is kept."""
     keys = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1", "MLFLOW_HTTP_REQUEST_TIMEOUT": "20"}
-    saved = {k: os.environ.get(k) for k in keys}
-    os.environ.update({k: v for k, v in keys.items() if saved[k] is None})
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
+    return set_environ({k: v for k, v in keys.items() if k not in os.environ})
 
 
 def _discard(tracker) -> None:

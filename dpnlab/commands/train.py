@@ -19,11 +19,10 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from dpnlab import console
-from dpnlab.config import Config, ConfigError, validate
-from dpnlab.errors import DemoError, Diverged, NoSpace
+from dpnlab.config import Config, validate
+from dpnlab.errors import ConfigError, DemoError, Diverged, NoSpace, RunBusy
 from dpnlab.jobs.branch import resolve_branch
 from dpnlab.jobs.ending import (
-    RunBusy,
     discard_own_dir,
     handlers_installed,
     interrupted_line,
@@ -32,10 +31,11 @@ from dpnlab.jobs.ending import (
     signal_handlers,
 )
 from dpnlab.jobs.group_job import group_result, group_summary, resolve_group_resume, train_group
-from dpnlab.jobs.job_info import SUMMARY, JobState, explicit_overrides, fail, hydra_tags, output_dir
+from dpnlab.jobs.job_info import JobState, explicit_overrides, fail, hydra_tags, output_dir
 from dpnlab.jobs.resume import resolve_resume
 from dpnlab.jobs.tracked_run import train_members, write_summary
 from dpnlab.preflight import check_environment
+from dpnlab.rundir import SUMMARY
 from dpnlab.store.tracking import open_store, resolve_uri
 from dpnlab.tune import JobResult  # a dict whose float() is the objective (hydra-optuna-sweeper)
 

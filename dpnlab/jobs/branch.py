@@ -18,7 +18,8 @@ from pathlib import Path
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
-from dpnlab.config import BRANCH_FIXED, TASK_META_KEYS, Config, ConfigError, to_flat_params, validate
+from dpnlab.config import BRANCH_FIXED, TASK_META_KEYS, Config, to_flat_params, validate
+from dpnlab.errors import ConfigError
 from dpnlab.store import lookup
 from dpnlab.store.tracking import default_uri
 

@@ -27,12 +27,11 @@ from collections.abc import Iterator
 from pathlib import Path
 from types import FrameType
 
-from dpnlab.errors import Diverged, NoSpace, RunBusy  # noqa: F401  (RunBusy: re-exported)
+from dpnlab.errors import Diverged, NoSpace, RunBusy
+from dpnlab.rundir import CHECKPOINT, GROUP, HYDRA, JOB, LOCK, file_lock, job_log, lock_held
 from dpnlab.store import held_stops
 
 log = logging.getLogger("dpnlab")
-
-LOCK = "run.lock"      # in a run's output dir: held (flock) by the process running it
 
 
 class Interrupted(KeyboardInterrupt):
@@ -224,7 +223,7 @@ def interrupted_line(err: KeyboardInterrupt) -> tuple[str, int]:
 def _resumable(out_dir: Path | None) -> bool:
     """``resume=<out_dir>`` continues it: a checkpoint, a group, or the start record of a run
     stopped before its first checkpoint (``job.json``)."""
-    return bool(out_dir) and any((Path(out_dir) / f).is_file() for f in ("checkpoint.pt", "group.json", "job.json"))
+    return bool(out_dir) and any((Path(out_dir) / f).is_file() for f in (CHECKPOINT, GROUP, JOB))
 
 
 def no_space_line(err: NoSpace) -> str:
@@ -312,30 +311,26 @@ def run_dir_lock(out_dir: Path) -> Iterator[None]:
     """An exclusive ``flock`` on ``<run dir>/run.lock`` for as long as the run is alive: a second
     ``resume=`` of a live run would otherwise write the same steps into the same MLflow run.
     The kernel drops the lock when the process dies (kill -9 included), so a stale lock file
-    never blocks a resume. No-op where ``fcntl`` is missing (Windows)."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover
-        yield
-        return
+    never blocks a resume (:func:`dpnlab.rundir.file_lock`). The lock file holds the pid."""
     path = Path(out_dir) / LOCK
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-    try:
+    with contextlib.ExitStack() as held:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fd = held.enter_context(file_lock(path))
         except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "another process"
-            raise RunBusy(f"run dir {out_dir} is in use by a live run (pid {holder}): "
+            try:
+                holder = path.read_bytes()[:32].decode(errors="replace").strip()
+            except OSError:
+                holder = ""
+            raise RunBusy(f"run dir {out_dir} is in use by a live run (pid {holder or 'another process'}): "
                           "wait for it to end or stop it first") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        if fd is not None:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, str(os.getpid()).encode(), 0)
         yield
-    finally:
-        os.close(fd)
 
 
 # ---------------------------------------------------------------------------------- Hydra's run dir
-HYDRA_FILES = {".hydra", LOCK}
+HYDRA_FILES = {HYDRA, LOCK}
 
 
 def discard_hydra_dir(out_dir: Path, job_name: str) -> bool:
@@ -345,10 +340,10 @@ def discard_hydra_dir(out_dir: Path, job_name: str) -> bool:
     A dir whose lock a live run holds is left alone: it is that run's (run dirs are named per
     process, ``-p<pid>``, but ``hydra.run.dir=`` may name one dir for two commands)."""
     out_dir, cwd = Path(out_dir).resolve(), Path.cwd().resolve()
-    if not out_dir.is_dir() or (out_dir / "checkpoint.pt").exists() or out_dir in (cwd, *cwd.parents):
+    if not out_dir.is_dir() or (out_dir / CHECKPOINT).exists() or out_dir in (cwd, *cwd.parents):
         return False   # never the working directory (hydra.run.dir=.) or a folder above it
     names = {p.name for p in out_dir.iterdir()}
-    if not names <= HYDRA_FILES | {f"{job_name}.log"} or _held_by_another(out_dir / LOCK):
+    if not names <= HYDRA_FILES | {job_log(job_name)} or lock_held(out_dir / LOCK):
         return False   # a live run's dir (one that shares this name), never ours to remove
     shutil.rmtree(out_dir, ignore_errors=True)
     parent = out_dir.parent
@@ -359,22 +354,6 @@ def discard_hydra_dir(out_dir: Path, job_name: str) -> bool:
             break
         parent = parent.parent
     return True
-
-
-def _held_by_another(lock: Path) -> bool:
-    """Whether another live process holds ``lock`` (:func:`run_dir_lock`)."""
-    try:
-        import fcntl
-        fd = os.open(lock, os.O_RDWR)
-    except (ImportError, OSError):   # no lock file (or no flock): nobody holds it
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        return False
-    except BlockingIOError:
-        return True
-    finally:
-        os.close(fd)
 
 
 def discard_own_dir(multirun: bool) -> None:

@@ -19,17 +19,16 @@ from typing import Any
 
 import numpy as np
 
-from dpnlab.config import Config, ConfigError
-from dpnlab.errors import NoSpace
-from dpnlab.jobs.ending import LOCK, run_dir_lock
-from dpnlab.jobs.job_info import JOB, SUMMARY, output_dir
+from dpnlab.config import Config
+from dpnlab.errors import ConfigError, NoSpace
+from dpnlab.jobs.ending import run_dir_lock
+from dpnlab.jobs.job_info import output_dir
 from dpnlab.jobs.resume import resolve_resume
 from dpnlab.jobs.tracked_run import train_members, write_summary
-from dpnlab.seed_run import CHECKPOINT
+from dpnlab.rundir import CHECKPOINT, GROUP, JOB, LOCK, SUMMARY, seed_dir_name
+from dpnlab.store.held_stops import store_call
 from dpnlab.store.lookup import find_run
-from dpnlab.store.tracking import Tracker, open_store, store_call
-
-GROUP = "group.json"   # in a group job's dir: {"group", "seeds", "dirs"}; each seed's run lives in seed<s>/
+from dpnlab.store.tracking import Tracker, open_store
 
 
 def seed_config(cfg: Config, seed: int) -> Config:
@@ -54,11 +53,11 @@ def train_group(cfg: Config, out_dir: Path | None = None,
     out_dir.mkdir(parents=True, exist_ok=True)
     meta_path = out_dir / GROUP
     new_group = not meta_path.is_file()
-    meta = {"group": uuid.uuid4().hex[:12], "seeds": list(cfg.seeds), "dirs": [f"seed{s}" for s in cfg.seeds]} \
+    meta = {"group": uuid.uuid4().hex[:12], "seeds": list(cfg.seeds), "dirs": [seed_dir_name(s) for s in cfg.seeds]} \
         if new_group else json.loads(meta_path.read_text())
     meta_path.write_text(json.dumps(meta, indent=1))
     todo = sorted(resume_states) if resume_states is not None else list(cfg.seeds)
-    specs = [(seed_config(cfg, s), out_dir / f"seed{s}", (resume_states or {}).get(s)) for s in todo]
+    specs = [(seed_config(cfg, s), out_dir / seed_dir_name(s), (resume_states or {}).get(s)) for s in todo]
     tags = {"group": meta["group"], "group_seeds": ",".join(map(str, meta["seeds"])),
             "group_dir": str(out_dir.resolve())}
     try:
@@ -156,7 +155,7 @@ def resolve_group_resume(cfg: Config, explicit: list[str]) -> tuple[Config, dict
         raise ConfigError(f"resume: group {path} has no checkpoint: it was stopped before any seed's first "
                           "one; start it again")
     for seed in [s for s, st in states.items() if st is None]:
-        _end_orphan(path / f"seed{seed}")
+        _end_orphan(path / seed_dir_name(seed))
     group_cfg = copy.deepcopy(group_cfg)
     group_cfg.seeds, group_cfg.seed, group_cfg.resume = list(meta["seeds"]), int(meta["seeds"][0]), cfg.resume
     return group_cfg, states

@@ -1,4 +1,4 @@
-"""What the commands share: the one-line error exit, the output files of a job, Hydra's run info.
+"""What the commands share: the one-line error exit, a job's output dir, Hydra's run info.
 
 Each command lives in its own module of this package; ``dpnlab.cli`` only parses and dispatches.
 """
@@ -6,15 +6,13 @@ Each command lives in its own module of this package; ``dpnlab.cli`` only parses
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 from hydra.core.hydra_config import HydraConfig
 
-from dpnlab.store.lookup import JOB, PARENT, read_parent  # noqa: F401  (the run dir's and the sweep dir's files)
+from dpnlab.rundir import stamped_dir
+from dpnlab.store.lookup import read_parent
 from dpnlab.store.tracking import runs_root
-
-SUMMARY = "summary.json"   # a job's result, in its output dir (read by the sweep table)
 
 
 class JobState:
@@ -31,7 +29,7 @@ def output_dir() -> Path:
     try:
         return Path(HydraConfig.get().runtime.output_dir)
     except ValueError:  # outside @hydra.main (Compose API in tests)
-        return runs_root() / "jobs" / time.strftime("%Y%m%d-%H%M%S")
+        return stamped_dir(runs_root() / "jobs")
 
 
 def hydra_tags() -> dict[str, str]:

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from dpnlab.config import Config, ConfigError, to_flat_params
+from dpnlab.config import Config, to_flat_params
+from dpnlab.errors import ConfigError
 from dpnlab.preflight import probe_server
 from dpnlab.store import lookup
 from dpnlab.store.tracking import default_uri

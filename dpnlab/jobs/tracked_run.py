@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -28,13 +27,13 @@ import torch
 from omegaconf import OmegaConf
 
 from dpnlab import console
-from dpnlab.config import Config, ConfigError, to_flat_params
-from dpnlab.errors import NoSpace, free_bytes, no_space_left
+from dpnlab.config import Config, to_flat_params
+from dpnlab.errors import ConfigError, Diverged, NoSpace, free_bytes, no_space_left
 from dpnlab.jobs.ending import Phase, deferred_signals, ended_run
-from dpnlab.jobs.job_info import JOB, SUMMARY, hydra_tags
-from dpnlab.metrics import Diverged
+from dpnlab.jobs.job_info import hydra_tags
 from dpnlab.pictures.strips import run_title, save_strip
-from dpnlab.seed_run import CHECKPOINT, Run
+from dpnlab.rundir import CHECKPOINT, HYDRA, JOB, PARTIAL, ROLLOUT_STRIP, SUMMARY, atomic_path
+from dpnlab.seed_run import Run
 from dpnlab.seeds.group import Group
 from dpnlab.store.tracking import Tracker, git_commit, runs_root
 
@@ -238,7 +237,7 @@ def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
     and is then a new run, tagged with its source."""
     run, tracker, state = m.run, m.tracker, m.resume_state
     branch = (state or {}).get("branch_tags")
-    for stale in m.out_dir.glob("tmp*.pt.tmp"):   # a checkpoint write cut by kill -9 (the dir is locked: ours)
+    for stale in m.out_dir.glob(PARTIAL):   # a checkpoint write cut by kill -9 (the dir is locked: ours)
         stale.unlink(missing_ok=True)
     if state is not None and not state.get("start"):
         m.phase("resume")
@@ -276,12 +275,11 @@ def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
 
 
 def _write_job(m: Member, cfg: Config, run_id: str | None) -> None:
-    """``job.json`` (:data:`dpnlab.store.lookup.JOB`), written whole or not at all (by rename)."""
+    """``job.json`` (:data:`dpnlab.rundir.JOB`), written whole or not at all (by rename)."""
     job = {"run_id": run_id, "tracking_uri": m.tracker.uri, "runs_root": str(m.run.root),
            "config": OmegaConf.to_container(OmegaConf.structured(cfg))}
-    part = m.out_dir / f".{JOB}.part"
-    part.write_text(json.dumps(job))
-    os.replace(part, m.out_dir / JOB)
+    with atomic_path(m.out_dir / JOB, suffix=".part") as part:
+        part.write_text(json.dumps(job))
 
 
 # ---------------------------------------------------------------------------------- disk space
@@ -360,16 +358,16 @@ def _initialise(members: Sequence[Member], group: Group, cfg: Config) -> None:
 
 def log_artifacts(tracker, run, out_dir: Path) -> None:
     """The job's ``.hydra/``, the final checkpoint and the rollout strip, as the run's artifacts."""
-    hydra_dir = out_dir / ".hydra"
-    if not hydra_dir.is_dir() and (out_dir.parent / ".hydra").is_dir():
-        hydra_dir = out_dir.parent / ".hydra"      # a seed of a group: the group job's config
+    hydra_dir = out_dir / HYDRA
+    if not hydra_dir.is_dir() and (out_dir.parent / HYDRA).is_dir():
+        hydra_dir = out_dir.parent / HYDRA      # a seed of a group: the group job's config
     if hydra_dir.is_dir():
-        tracker.log_artifact(hydra_dir, ".hydra")
+        tracker.log_artifact(hydra_dir, HYDRA)
     if run.cfg.tracking.checkpoint and (out_dir / CHECKPOINT).is_file():
         tracker.log_artifact(out_dir / CHECKPOINT, "checkpoints")
     try:
         frames = run.greedy_frames()
-        strip = out_dir / "rollout.png"
+        strip = out_dir / ROLLOUT_STRIP
         save_strip(frames, strip, run_title(run.cfg, "greedy episode"))
         tracker.log_artifact(strip, "figures")
     except Exception as err:  # a figure must never fail a finished run

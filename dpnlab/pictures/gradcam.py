@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from dpnlab.errors import InputError  # noqa: F401  (re-exported: the commands' input errors)
+from dpnlab.errors import InputError
 
 TARGETS = ("action", "margin")   # gradcam: what the heat map explains (see :func:`gradcam_maps`)
 # margin by default: the raw output of Q/P carries a level shared by all actions, which cannot change

@@ -16,13 +16,11 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from dpnlab.reporting.aggregate import (  # noqa: F401  (re-exported: the report's public aggregation names)
+from dpnlab.reporting.aggregate import (
     BELLMAN,
     BELLMAN_ITERATIONS,
     DEMO,
     EVAL,
-    GROUP,
-    STATES,
     TASK_OUTCOME,
     TRAIN,
     bellman_means,
@@ -33,7 +31,6 @@ from dpnlab.reporting.aggregate import (  # noqa: F401  (re-exported: the report
     interval,
     per_step,
     seed_curve,
-    summarize,
     with_iterations,
     without_u,
 )

@@ -41,6 +41,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from dpnlab.environ import set_environ
+
 __all__ = ["EnvWorkerError", "SeedEnvs", "wants_processes"]
 
 StepResult = tuple[np.ndarray, float, bool, bool, dict]
@@ -192,12 +194,10 @@ class SeedEnvs:
         env_vars = {k: os.environ[k] for k in PASSED_ENV if k in os.environ}
         env_vars.update({k: os.environ.get(k, "1") for k in ONE_THREAD})
         ctx = mp.get_context("spawn")
-        saved = {k: os.environ.get(k) for k in ONE_THREAD}
         try:
             # a spawned child copies the environment at start: limit its thread pools before
             # it imports numpy (os.environ.update in the worker comes too late for that)
-            os.environ.update({k: env_vars[k] for k in ONE_THREAD})
-            with _spawn_start_method(ctx):
+            with set_environ({k: env_vars[k] for k in ONE_THREAD}), _spawn_start_method(ctx):
                 for i, payload in enumerate(payloads):
                     parent, child = ctx.Pipe(duplex=True)
                     proc = ctx.Process(target=_worker, args=(i, child, payload, env_vars),
@@ -209,12 +209,6 @@ class SeedEnvs:
         except BaseException:
             self.close()
             raise
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
         names = self._gather(range(self.n), timeout=_START_TIMEOUT_S, kind="ready")
         self.names = [f"env {i} ({names[i]})" for i in range(self.n)]
 

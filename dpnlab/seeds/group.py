@@ -39,8 +39,9 @@ import torch
 
 from dpnlab.config import Config
 from dpnlab.envs import episode_seed, make_env
+from dpnlab.errors import Diverged
 from dpnlab.memory import Batch, Memory
-from dpnlab.metrics import Diverged, episode_outcome
+from dpnlab.metrics import episode_outcome
 from dpnlab.seeds.envs import SeedEnvs, wants_processes
 from dpnlab.seeds.precision import resolve_parallel, resolve_stack
 from dpnlab.seeds.stacked import StackedAgents, stackable

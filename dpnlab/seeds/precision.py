@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from dpnlab.config import ConfigError
+from dpnlab.errors import ConfigError
 
 
 def cpu_float_mode(flush_denormal: bool) -> None:

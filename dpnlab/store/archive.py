@@ -64,7 +64,7 @@ from typing import TYPE_CHECKING
 from mlflow.entities import RunStatus
 from mlflow.exceptions import MlflowException
 
-from dpnlab.config import ConfigError
+from dpnlab.errors import ConfigError
 from dpnlab.store.tracking import Tracker, open_store, resolve_uri
 
 if TYPE_CHECKING:

@@ -14,14 +14,11 @@ from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
-from dpnlab.config import Config, ConfigError, validate
-from dpnlab.seed_run import CHECKPOINT, read_checkpoint  # noqa: F401  (CHECKPOINT: the run dir's file)
+from dpnlab.config import Config, validate
+from dpnlab.errors import ConfigError
+from dpnlab.rundir import CHECKPOINT, JOB, PARENT
+from dpnlab.seed_run import read_checkpoint
 from dpnlab.store.tracking import default_uri, open_store, sqlite_path
-
-# in a run's dir, written before its MLflow run is made and again with its id:
-# {"run_id" (null until the run exists), "tracking_uri", "runs_root", "config" (as a checkpoint holds it)}
-JOB = "job.json"
-PARENT = "parent.json"     # in the sweep dir: the sweep's parent MLflow run {"run_id", "tracking_uri", "experiment"}
 
 
 def read_parent(sweep_dir: Path) -> dict | None:

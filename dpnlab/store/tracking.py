@@ -27,7 +27,8 @@ from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
 from dpnlab.errors import ConfigError, NoSpace, no_space_left
-from dpnlab.store.held_stops import STORE, in_store_call, store_call  # noqa: F401  (re-exported)
+from dpnlab.rundir import atomic_path, file_lock
+from dpnlab.store.held_stops import STORE, store_call
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -88,30 +89,16 @@ def store_lock(db: Path) -> Iterator[None]:
     migrations when the first client touches a fresh file; two processes doing that at once
     fail ("duplicate column name", "table already exists") — the race of a fresh
     ``dpnlab sweep hydra/launcher=joblib``. Once the schema exists the lock is held only
-    for the cheap "all tables exist" check. No-op where ``fcntl`` is missing (Windows)."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover
+    for the cheap "all tables exist" check (:func:`dpnlab.rundir.file_lock`)."""
+    with contextlib.ExitStack() as held:
+        try:
+            held.enter_context(file_lock(Path(f"{db}.lock"), wait=LOCK_SECONDS, mode=0o644))
+        except TimeoutError:
+            raise
+        except OSError as err:   # a read-only folder: reading the store needs no lock (open_store), writing does
+            raise ConfigError(f"tracking.uri: cannot write the store {db} ({err.strerror}): a read-only store "
+                              "can be read, not written") from None
         yield
-        return
-    try:
-        fd = os.open(f"{db}.lock", os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError as err:   # a read-only folder: reading the store needs no lock (open_store), writing does
-        raise ConfigError(f"tracking.uri: cannot write the store {db} ({err.strerror}): a read-only store "
-                          "can be read, not written") from None
-    try:
-        deadline = time.monotonic() + LOCK_SECONDS
-        while True:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f"{db}.lock held for over {LOCK_SECONDS:.0f}s") from None
-                time.sleep(0.05)
-        yield
-    finally:
-        os.close(fd)  # releases the lock
 
 
 def git_commit(cwd: Path | None = None) -> str:
@@ -312,19 +299,16 @@ def _drop_template() -> None:
 def _start_from_template(db: Path) -> bool:
     """Put a copy of the schema template at ``db`` (by rename: a store is never half-copied);
     True if it did. Any failure leaves ``db`` as it was, for MLflow to create the usual way."""
-    part = db.with_name(f".{db.name}.{os.getpid()}.part")
     try:
         template = schema_template()
         if template is None:
             return False
-        shutil.copyfile(template, part)
-        os.replace(part, db)
+        with atomic_path(db, suffix=".part") as part:
+            shutil.copyfile(template, part)
         return True
     except Exception as err:   # the cache is a shortcut, never a reason to fail
         log.debug("store template not used (%s): MLflow creates %s", err, db)
         return False
-    finally:
-        part.unlink(missing_ok=True)
 
 
 class Tracker:
