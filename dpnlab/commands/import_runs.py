@@ -15,7 +15,7 @@ from pathlib import Path
 from dpnlab import console
 from dpnlab.errors import ConfigError
 from dpnlab.store import archive
-from dpnlab.store.tracking import resolve_uri, sqlite_path
+from dpnlab.store.tracking import resolve_uri, sqlite_path, sqlite_tables
 
 USAGE = "dpnlab import DIR [DIR ...] [tracking.uri=URI]   (folders written by dpnlab report)"
 
@@ -55,11 +55,7 @@ def check_store(uri: str) -> None:
     if not db.is_file() or db.stat().st_size == 0:
         return
     try:
-        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-        try:
-            tables = {r[0] for r in con.execute("select name from sqlite_master where type='table'")}
-        finally:
-            con.close()
+        tables = sqlite_tables(db)
     except sqlite3.Error as err:
         raise ConfigError(f"tracking.uri: {db} is not a sqlite database ({err})") from None
     if not {"runs", "alembic_version"} <= tables:

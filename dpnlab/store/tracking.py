@@ -187,11 +187,7 @@ def _store_state(db: Path) -> str:
     if not db.exists() or db.stat().st_size == 0:
         return "fresh"
     try:
-        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-        try:
-            tables = {name for (name,) in con.execute("select name from sqlite_master where type = 'table'")}
-        finally:
-            con.close()
+        tables = sqlite_tables(db)
     except sqlite3.Error as err:
         raise ConfigError(f"tracking.uri: {db} is not an MLflow store ({err})") from None
     expected = _schema()[0]
@@ -200,6 +196,16 @@ def _store_state(db: Path) -> str:
     if tables and "alembic_version" not in tables and not tables & (expected or {"experiments", "runs"}):
         raise ConfigError(f"tracking.uri: {db} is a sqlite file without MLflow's tables (not an MLflow store)")
     return "partial"
+
+
+def sqlite_tables(db: Path) -> set[str]:
+    """The tables of the sqlite file ``db``, read without writing (``sqlite3.Error`` for a file
+    that is not a sqlite database)."""
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        return {name for (name,) in con.execute("select name from sqlite_master where type = 'table'")}
+    finally:
+        con.close()
 
 
 @functools.cache
