@@ -33,7 +33,7 @@ except ImportError:  # pragma: no cover  (Windows: no flock; the locks are no-op
     fcntl = None
 
 CHECKPOINT = "checkpoint.pt"
-PARTIAL = "tmp*.pt.tmp"     # a checkpoint write cut by kill -9 (atomic_path's and keep_copy's temp files)
+PARTIAL = "tmp*.tmp"        # a write cut by kill -9 (atomic_path's and keep_copy's temp files)
 # {"run_id" (null until the run exists), "tracking_uri", "runs_root", "config" (as a checkpoint holds it)}
 JOB = "job.json"
 SUMMARY = "summary.json"

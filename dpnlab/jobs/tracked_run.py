@@ -237,7 +237,7 @@ def _start(cfg: Config, m: Member, group_tags: dict[str, str]) -> None:
     and is then a new run, tagged with its source."""
     run, tracker, state = m.run, m.tracker, m.resume_state
     branch = (state or {}).get("branch_tags")
-    for stale in m.out_dir.glob(PARTIAL):   # a checkpoint write cut by kill -9 (the dir is locked: ours)
+    for stale in m.out_dir.glob(PARTIAL):   # a write cut by kill -9 (the dir is locked: ours)
         stale.unlink(missing_ok=True)
     if state is not None and not state.get("start"):
         m.phase("resume")
@@ -278,7 +278,7 @@ def _write_job(m: Member, cfg: Config, run_id: str | None) -> None:
     """``job.json`` (:data:`dpnlab.rundir.JOB`), written whole or not at all (by rename)."""
     job = {"run_id": run_id, "tracking_uri": m.tracker.uri, "runs_root": str(m.run.root),
            "config": OmegaConf.to_container(OmegaConf.structured(cfg))}
-    with atomic_path(m.out_dir / JOB, suffix=".part") as part:
+    with atomic_path(m.out_dir / JOB, suffix=".json.tmp") as part:
         part.write_text(json.dumps(job))
 
 
