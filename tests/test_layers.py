@@ -204,3 +204,14 @@ def test_names_are_imported_from_their_owner():
     found = reexports_used()
     assert not found, "names taken from a module that only imports them (import them from their owner):\n" \
         + "\n".join(found)
+
+
+def test_every_package_ships():
+    """A package missing from ``[tool.setuptools] packages`` works in the editable install the
+    tests use and is absent from a wheel: every folder with an ``__init__.py`` is listed."""
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = set()
+    for top, name in (("dpnlab", "dpnlab"), ("tasks", "dpnlab_tasks")):
+        for init in (ROOT / top).rglob("__init__.py"):
+            found.add(".".join((name, *init.parent.relative_to(ROOT / top).parts)))
+    assert found - listed == set(), f"pyproject.toml [tool.setuptools] packages lacks {sorted(found - listed)}"
