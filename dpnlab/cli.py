@@ -3,7 +3,7 @@
 ``train``/``sweep``/``demo`` are one ``@hydra.main`` app each (:mod:`dpnlab.commands.train`,
 :mod:`dpnlab.commands.demo`); the console script picks the subcommand, rewrites ``sys.argv``
 (``sweep`` adds ``--multirun``) and calls it, so Hydra's multirun, launchers (joblib, submitit)
-and output dirs all work. Overrides are composed once up front (:func:`preflight`) so that an
+and output dirs all work. Overrides are composed once up front (:func:`check_overrides`) so that an
 error in the user's input is one line on stderr and exit code 2, raised before any MLflow run
 exists. ``ui``, ``report``, ``rollout`` and ``gradcam`` are plain functions of ``argv``.
 """
@@ -24,7 +24,7 @@ from hydra.errors import HydraException, MissingConfigException
 from omegaconf import ListConfig, OmegaConf, open_dict
 from omegaconf.errors import InterpolationResolutionError, OmegaConfBaseException
 
-from dpnlab.config import check_branch_keys, check_budget, validate, validate_demo
+from dpnlab.config import validate, validate_demo
 from dpnlab.errors import ConfigError
 
 # Only what parsing and validating the user's input needs (the config, the signal guard) is
@@ -32,6 +32,7 @@ from dpnlab.errors import ConfigError
 # dispatch below, once the input has passed: a bad value fails fast (`dpnlab train eta=-1`
 # in about a second), before any of them loads. This is the one place dpnlab imports late.
 from dpnlab.jobs.ending import deferred_signals, interrupted_line, signal_handlers
+from dpnlab.value_checks import check_branch_keys, check_budget
 
 USAGE = """usage: dpnlab <command> [hydra overrides...]
 
@@ -99,7 +100,7 @@ _GROUPS = {"algo": ("algo",), "task": ("task",), "init": ("init",), "line": ("al
            "experiment": ("",), "ablation": ("",), "budget": ("",), "hparams_search": ("",), "debug": ("",)}
 
 
-def preflight(overrides: list[str], multirun: bool = False, config: str = "config") -> str | None:
+def check_overrides(overrides: list[str], multirun: bool = False, config: str = "config") -> str | None:
     """Parse, compose and validate the overrides before Hydra runs, so that a bad override is one
     line and nothing (no run dir, no sweep dir, no MLflow run) is made.
 
@@ -184,7 +185,7 @@ def _check_composed(overrides: list[str], first: bool, config: str = "config") -
     """Compose ``overrides`` and validate the result: the error line, or None. ``first``: the
     first combination, whose composition errors are reported; for later ones a composition
     error is left to Hydra (it is not what this check looks for). A ``budget=`` the preset has
-    no file for is an error (:func:`dpnlab.config.check_budget`)."""
+    no file for is an error (:func:`dpnlab.value_checks.check_budget`)."""
     GlobalHydra.instance().clear()
     try:
         with initialize_config_module(config_module="dpnlab_conf", version_base=None):
@@ -325,7 +326,7 @@ def _run_hydra(job_name: str, argv: list[str]) -> int:
     flags = [a for a in argv if a in ("--multirun", "-m")]
     options, rest, problem = _split_options([a for a in argv if a not in ("--multirun", "-m")])
     if not problem and not options:
-        problem = preflight(rest, multirun=len(flags) > 0, config=PRIMARY[job_name])
+        problem = check_overrides(rest, multirun=len(flags) > 0, config=PRIMARY[job_name])
     if problem:
         print(f"dpnlab: error: {problem}", file=sys.stderr)
         return 2

@@ -1,7 +1,7 @@
 """Checks of what would fail *later* on this machine, made before any MLflow run or output exists.
 
 :func:`dpnlab.config.validate` checks each value against its type and range, and the
-contradictions that need nothing but the config (:func:`dpnlab.config.check_values`). Some
+contradictions that need nothing but the config (:func:`dpnlab.value_checks.check_values`). Some
 configs are valid and still cannot run here: a device torch cannot open, a store that is
 unreachable, a local memory larger than the machine's RAM, an artifact folder nobody can
 write. Each of those used to pass validation and crash minutes later, leaving a FAILED (or
@@ -21,11 +21,12 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
-from dpnlab.config import Config, gl_error
+from dpnlab.config import Config
 from dpnlab.envs import make_env
 from dpnlab.errors import ConfigError, size_text
 from dpnlab.rundir import writable_target
 from dpnlab.store.tracking import default_uri, runs_root, sqlite_path
+from dpnlab.value_checks import gl_error
 
 PROBE_SECONDS = 3.0           # one try at a tracking server (MLflow itself retries for minutes)
 MEMORY_FRACTION = 0.9         # of the memory available now, for the local memory D

@@ -1,7 +1,8 @@
 """Hyper-parameter search with ``hydra-optuna-sweeper``: what dpnlab adds to the plugin.
 
-``dpnlab sweep experiment=tune_eta`` (``conf/experiment/tune_eta.yaml``) runs Optuna's TPE over
-η; each trial is one ordinary dpnlab job (an MLflow child run of the sweep's parent run).
+``dpnlab sweep hparams_search=tune_eta`` (``conf/hparams_search/tune_eta.yaml``; ``experiment=tune_eta``
+is its alias) runs Optuna's TPE over η; each trial is one ordinary dpnlab job (an MLflow child run of
+the sweep's parent run).
 Three small adapters make the plugin work here:
 
 * :class:`JobResult`: the sweeper reads a job's objective as ``float(return value)``; the job

@@ -234,12 +234,12 @@ def test_bad_fixed_value_is_one_line_before_any_dir(tmp_path, capsys, args, need
 def test_preflight_leaves_a_bad_swept_value_to_its_job():
     """A swept value that only some jobs have (eta=1,-1) is not the sweep's error: the bad job is
     listed as invalid in the table (tests/test_report.py), the others run."""
-    from dpnlab.cli import preflight
-    assert preflight([*SMOKE, "eta=1,-1"], multirun=True) is None
-    assert preflight([*SMOKE, "eta=0,-1"], multirun=True) is None   # each job's own bad value
-    assert preflight([*SMOKE, "learn.memory=10", "learn.batch_size=8,16"], multirun=True) is None
-    assert "learn.memory" in preflight([*SMOKE, "learn.memory=4", "seed=0,1"], multirun=True)
-    assert preflight([*SMOKE, "threads=${hydra:launcher.cpus_per_task}"]) is None   # only the job knows
+    from dpnlab.cli import check_overrides
+    assert check_overrides([*SMOKE, "eta=1,-1"], multirun=True) is None
+    assert check_overrides([*SMOKE, "eta=0,-1"], multirun=True) is None   # each job's own bad value
+    assert check_overrides([*SMOKE, "learn.memory=10", "learn.batch_size=8,16"], multirun=True) is None
+    assert "learn.memory" in check_overrides([*SMOKE, "learn.memory=4", "seed=0,1"], multirun=True)
+    assert check_overrides([*SMOKE, "threads=${hydra:launcher.cpus_per_task}"]) is None   # only the job knows
 
 
 def test_version(tmp_path, capsys):

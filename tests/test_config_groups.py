@@ -107,13 +107,13 @@ def test_a_budget_the_preset_lacks_is_refused(overrides: str, line: str):
     with pytest.raises(ConfigError) as err:
         compose_validated(overrides.split())
     assert str(err.value) == line
-    assert cli.preflight(overrides.split()) == line
+    assert cli.check_overrides(overrides.split()) == line
 
 
 def test_a_sweep_is_refused_when_one_of_its_presets_lacks_the_budget():
-    line = cli.preflight(["experiment=fig6_eta,fig5", "budget=cpu"], multirun=True)
+    line = cli.check_overrides(["experiment=fig6_eta,fig5", "budget=cpu"], multirun=True)
     assert line is not None and line.startswith("budget: experiment=fig5 has no cpu budget")
-    assert cli.preflight(["experiment=fig6_eta,fig11_tshirt", "budget=cpu"], multirun=True) is None
+    assert cli.check_overrides(["experiment=fig6_eta,fig11_tshirt", "budget=cpu"], multirun=True) is None
 
 
 def test_each_entry_point_has_its_own_primary_config():
@@ -125,8 +125,9 @@ def test_each_entry_point_has_its_own_primary_config():
     demo = _compose("", "demo")
     assert OmegaConf.to_container(demo.demo) == {"mode": "scripted", "out": None}
     assert "-demo-${task.name}-${demo.mode}" in OmegaConf.to_container(demo.hydra.run)["dir"]
-    assert cli.preflight(["report.out=x"]).startswith("Could not override 'report.out'")
-    assert cli.preflight(["demo.mode=typed"], config="demo") == "demo.mode: must be scripted or human, got 'typed'"
+    assert cli.check_overrides(["report.out=x"]).startswith("Could not override 'report.out'")
+    assert (cli.check_overrides(["demo.mode=typed"], config="demo")
+            == "demo.mode: must be scripted or human, got 'typed'")
     assert report.parse_args(["report.experiment=fig6_eta_cpu,fig5_cpu"]).report == ReportConfig(
         experiment=["fig6_eta_cpu", "fig5_cpu"])
 

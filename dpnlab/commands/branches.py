@@ -30,13 +30,14 @@ from pathlib import Path
 import pandas as pd
 
 from dpnlab import console
-from dpnlab.config import Config, key_values, to_flat_params
+from dpnlab.config import Config, to_flat_params
 from dpnlab.diagnostics import PREFIX
 from dpnlab.errors import ConfigError
 from dpnlab.jobs.branch import BRANCH_ITERATION, BRANCH_OF, BRANCH_SAMPLES
 from dpnlab.rundir import JOB
 from dpnlab.store import lookup
 from dpnlab.store.tracking import default_uri, open_store, runs_root
+from dpnlab.value_checks import key_values
 
 KNOWN = ("tracking.uri", "out")
 #: params that say where, how long and with which bookkeeping a run ran: never a variant

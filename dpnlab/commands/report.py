@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dpnlab import console
-from dpnlab.config import ReportConfig, key_values
+from dpnlab.config import ReportConfig
 from dpnlab.errors import ConfigError
 from dpnlab.reporting import aggregate
 from dpnlab.reporting.aggregate import METRIC_KEYS, summarize
@@ -30,6 +30,7 @@ from dpnlab.rundir import existing_parent, stamped_dir
 from dpnlab.store import archive
 from dpnlab.store.lookup import read_parent
 from dpnlab.store.tracking import Tracker, default_uri, git_commit, runs_root, sqlite_path
+from dpnlab.value_checks import key_values
 
 if TYPE_CHECKING:   # pandas, matplotlib, scipy, mlflow are imported once the arguments are good
     import pandas as pd
@@ -90,7 +91,7 @@ def parse_args(argv: list[str]) -> Options:
 
 def _defaults() -> dict[str, dict]:
     """The ``report`` and ``tracking`` sections of the report's primary config ``conf/report.yaml``
-    (defaults live in conf/ only), composed with Hydra's Compose API as :func:`dpnlab.cli.preflight` does."""
+    (defaults live in conf/ only), composed with Hydra's Compose API as :func:`dpnlab.cli.check_overrides` does."""
     from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from dpnlab.agents import agent_class
-from dpnlab.config import Config, key_values
+from dpnlab.config import Config
 from dpnlab.envs import Episode, make_env, play_greedy, resolve_device, strip_seed
 from dpnlab.errors import ConfigError, InputError
 from dpnlab.pictures.gradcam import (
@@ -52,6 +52,7 @@ from dpnlab.rundir import CHECKPOINT, GROUP, JOB, ROLLOUT, SEED_DIRS, writable_t
 from dpnlab.seeds.precision import cpu_float_mode
 from dpnlab.store import lookup
 from dpnlab.store.tracking import Tracker, default_uri, sqlite_path
+from dpnlab.value_checks import key_values
 
 # the keys (key=value) each command takes
 KEYS = ("run", "tracking.uri", "seed", "out", "frames", "threads", "device")

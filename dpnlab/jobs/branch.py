@@ -18,10 +18,11 @@ from pathlib import Path
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
-from dpnlab.config import BRANCH_FIXED, TASK_META_KEYS, Config, to_flat_params, validate
+from dpnlab.config import TASK_META_KEYS, Config, to_flat_params, validate
 from dpnlab.errors import ConfigError
 from dpnlab.store import lookup
 from dpnlab.store.tracking import default_uri
+from dpnlab.value_checks import BRANCH_FIXED
 
 BRANCH_OF = "dpnlab.branch_of"                # the source's MLflow run id
 BRANCH_ITERATION = "dpnlab.branch_iteration"  # the source's completed iterations at the checkpoint
@@ -36,7 +37,7 @@ FREE = ("iterations", "algo.loss", "algo.operator", "threads", "device", "flush_
 
 def allowed(key: str) -> bool:
     """May a branch change ``key``? The learning keys (``learn.*`` but the shapes and the
-    optimiser's kind: :data:`dpnlab.config.BRANCH_FIXED`, refused as the command line is
+    optimiser's kind: :data:`dpnlab.value_checks.BRANCH_FIXED`, refused as the command line is
     parsed), the target operator and the loss, the budget, where it runs and is logged."""
     return key not in BRANCH_FIXED and (key in FREE or key.startswith(("learn.", "tracking.")))
 
@@ -59,7 +60,7 @@ def resolve_branch(cfg: Config, explicit: list[str]) -> tuple[Config, dict]:
     leaves = {k: o for k, o in leaves.items() if k != "branch" and not k.startswith(("hydra", "hydra/"))}
     now_flat, old_flat = to_flat_params(cfg), to_flat_params(old)
     for key in sorted(leaves):
-        if key in BRANCH_FIXED:   # the command line's parse refuses these (dpnlab.cli.preflight)
+        if key in BRANCH_FIXED:   # the command line's parse refuses these (dpnlab.cli.check_overrides)
             raise ConfigError(f"{key}: cannot be given with branch=: {BRANCH_FIXED[key]}")
         if not allowed(key) and now_flat.get(key) != old_flat.get(key):
             raise ConfigError(f"branch: {key}={now_flat.get(key)} differs from the checkpoint's "
