@@ -208,12 +208,18 @@ def verdict_table(rows: pd.DataFrame) -> str:
     return _table(cols, [[cell.get(c, str)(r.get(c) or "—") for c in cols] for r in rows.to_dict("records")])
 
 
+def code(text: str) -> str:
+    """``text`` as one inline code span, also where it holds a backtick (an MLflow filter names
+    ``params.`init.name```): markdown then needs a longer fence around it, padded with spaces."""
+    return f"`` {text} ``" if "`" in text else f"`{text}`"
+
+
 def _preset_block(built: Rebuilt, section: Section) -> list[str]:
     p = built.preset
     quoted = " ".join(a if " " not in a else f'"{a}"' for a in built.args)
     out = [f"### `{p}`", ""] + ([notes(built.runs), ""] if notes(built.runs) else [])
-    out += [f"- rerun: `dpnlab sweep experiment={p}`; publish: `dpnlab report {quoted} report.out=docs/results/{p}`, "
-            "then `make results`",
+    publish = code(f"dpnlab report {quoted} report.out=docs/results/{p}")
+    out += [f"- rerun: `dpnlab sweep experiment={p}`; publish: {publish}, then `make results`",
             f"- budget: {budget(built.summary)}; runs: {len(built.runs)}; report: [summary]({p}/summary.md), "
             f"[runs]({p}/runs.csv)", "", seed_table(built, section.stat), "",
             f"![{p} {section.image}]({p}/{section.image})", ""]
