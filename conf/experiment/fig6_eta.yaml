@@ -2,19 +2,16 @@
 # Paper Fig. 6: effect of η on DPN and Dueling DPN, 5-DOF reacher, five repetitions.
 #   dpnlab sweep experiment=fig6_eta
 #   dpnlab sweep experiment=fig6_eta budget=cpu     (900 samples, U = 3: conf/budget/fig6_eta/cpu.yaml)
-# One job at a time (joblib with one worker: the same launcher as its CPU budget, so that the
-# two differ only in the budget).
+# One job at a time (Hydra's basic launcher, in both budgets); on a cluster give a launcher:
+#   dpnlab sweep experiment=fig6_eta hydra/launcher=slurm   (docs/scale-out.md)
 defaults:
   - _self_
   - optional /budget/fig6_eta@_global_: ${budget}
   - override /task: reacher
-  - override /hydra/launcher: joblib
 tracking:
   experiment: fig6_eta
 seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
-  launcher:
-    n_jobs: 1
   sweeper:
     params:
       algo: ddpn,dpn
