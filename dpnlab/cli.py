@@ -181,16 +181,27 @@ def _under_key(error_key: str, swept: str) -> bool:
     return any(p == "" or error_key == p or error_key.startswith(p + ".") for p in prefixes)
 
 
-def _check_composed(overrides: list[str], first: bool, config: str = "config") -> str | None:
-    """Compose ``overrides`` and validate the result: the error line, or None. ``first``: the
-    first combination, whose composition errors are reported; for later ones a composition
-    error is left to Hydra (it is not what this check looks for). A ``budget=`` the preset has
-    no file for is an error (:func:`dpnlab.value_checks.check_budget`)."""
+def _composed(overrides: list[str], config: str, budget: bool = True):
+    """``config`` composed with ``overrides`` and Hydra's own config, as the job will be; with
+    ``budget``, a ``budget=`` the preset has no file for is a ConfigError
+    (:func:`dpnlab.value_checks.check_budget`)."""
     GlobalHydra.instance().clear()
     try:
         with initialize_config_module(config_module="dpnlab_conf", version_base=None):
             cfg = compose(config, overrides=overrides, return_hydra_config=True)
+    finally:
+        GlobalHydra.instance().clear()
+    if budget:
         check_budget(OmegaConf.to_container(cfg.hydra.runtime.choices))
+    return cfg
+
+
+def _check_composed(overrides: list[str], first: bool, config: str = "config") -> str | None:
+    """Compose ``overrides`` and validate the result: the error line, or None. ``first``: the
+    first combination, whose composition errors are reported; for later ones a composition
+    error is left to Hydra (it is not what this check looks for)."""
+    try:
+        cfg = _composed(overrides, config)
         with open_dict(cfg):
             del cfg["hydra"]
         return _unresolvable(cfg) or _invalid(cfg, config)
@@ -200,24 +211,17 @@ def _check_composed(overrides: list[str], first: bool, config: str = "config") -
         return _missing_line(err) if first else None
     except (HydraException, ValueError, OmegaConfBaseException) as err:   # ValueError: e.g. `algo=1`
         return _one_line(f"{err}\n{err.__cause__ or ''}") if first else None
-    finally:
-        GlobalHydra.instance().clear()
 
 
 def _budget_problem(overrides: list[str], config: str) -> str | None:
     """``budget=cpu`` with a preset that has no cpu budget: one line (a composition error is
     :func:`_check_composed`'s to report)."""
-    GlobalHydra.instance().clear()
     try:
-        with initialize_config_module(config_module="dpnlab_conf", version_base=None):
-            cfg = compose(config, overrides=overrides, return_hydra_config=True)
-        check_budget(OmegaConf.to_container(cfg.hydra.runtime.choices))
+        _composed(overrides, config)
     except ConfigError as err:
         return str(err)
     except (HydraException, ValueError, OmegaConfBaseException):
         return None
-    finally:
-        GlobalHydra.instance().clear()
     return None
 
 
@@ -226,19 +230,14 @@ def _check_hydra(overrides: list[str], multirun: bool, config: str = "config") -
     and the job's dir resolved: a wrong one is one line here, where Hydra would print its
     message over several lines (and a dir it cannot name after an error in its error handler)."""
     key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
-    GlobalHydra.instance().clear()
     try:
-        with initialize_config_module(config_module="dpnlab_conf", version_base=None):
-            cfg = compose(config, overrides=overrides, return_hydra_config=True)
-        OmegaConf.select(cfg, key)   # resolves its interpolations
+        OmegaConf.select(_composed(overrides, config, budget=False), key)   # resolves its interpolations
     except MissingConfigException as err:
         return _missing_line(err)
     except InterpolationResolutionError as err:
         return None if "HydraConfig was not set" in str(err) else f"{key}: {_one_line(err)}"
     except (HydraException, ValueError, OmegaConfBaseException) as err:
         return _one_line(f"{err}\n{err.__cause__ or ''}")
-    finally:
-        GlobalHydra.instance().clear()
     return None
 
 
