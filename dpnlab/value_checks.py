@@ -13,15 +13,12 @@ import inspect
 import os
 from collections.abc import Sequence
 from importlib.resources import files
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import dpnlab_tasks  # noqa: F401  (registers the gymnasium ids check_task_kwargs looks up)
 import gymnasium as gym
 
 from dpnlab.errors import ConfigError
-
-if TYPE_CHECKING:
-    from dpnlab.config import Config, TaskConfig
 
 
 def check_budget(choices: dict[str, Any]) -> None:
@@ -54,8 +51,9 @@ SCHEMES = {"sqlite", "http", "https", "file", "postgresql", "mysql", "mssql", "d
 
 
 # ---------------------------------------------------------------------------------- contradictions
-def check_values(c: Config) -> None:
-    """Contradictions and ranges that need only the config."""
+def check_values(c: Any) -> None:
+    """Contradictions and ranges that need only the config (``c``: a :class:`dpnlab.config.Config`;
+    typed loosely, as this module sits below the one that defines it)."""
     if not 0 <= c.seed <= SEED_MAX:
         raise ConfigError(f"seed: must be in [0, 2**32 - 1], got {c.seed}")
     if c.seeds is not None:
@@ -111,8 +109,9 @@ def check_algo_name(name: str, family: str, dueling: bool, update_every: str) ->
                       f"algo.dueling={str(dueling).lower()} is {expected} (use algo={expected})")
 
 
-def check_task_kwargs(task: TaskConfig) -> None:
-    """Unknown task keys are caught against the env constructor's signature (no env is built)."""
+def check_task_kwargs(task: Any) -> None:
+    """Unknown task keys are caught against the env constructor's signature (no env is built);
+    ``task``: a :class:`dpnlab.config.TaskConfig`."""
     try:
         spec = gym.spec(task.env_id)
     except gym.error.Error:
