@@ -1,6 +1,6 @@
 # @package _global_
 # Paper Fig. 5 at Table 1 as printed, restricted to 5 DOF and init none: DPN,
-# Dueling DPN, DQN and Dueling DQN (per env step, Nature DQN), 2 seeds (paper: 5).
+# Dueling DPN, DQN and Dueling DQN (per env step, Nature DQN), the paper's 5 seeds.
 #   dpnlab sweep experiment=fig5_u80_5dof
 # Wall time on 2 CPU cores, measured (machines as in docs/performance.md). On the Sapphire-Rapids
 # Xeon (one job per algo and seed, two at a time, one thread each): the DQNs 5-7 min per 2-seed
@@ -12,17 +12,18 @@
 # a DDPN 2-seed group alone on the idle machine (threads=2, the seeds side by side) 161 min
 # (seed 0 diverged in iteration 13, seed 1 finished); DPN seed 2 (one thread, a DDPN run beside
 # it) diverged in iteration 8 after 53 min. On the AMD EPYC (Zen 3, AVX2), one thread each,
-# side by side, little else running: DPN seed 3 87.1 min, DDPN seed 2 110.6 min (both finished).
+# side by side, little else running: DPN seed 3 87.1 min, DDPN seed 2 110.6 min (both finished);
+# the DQN and Dueling DQN seeds 2-4 as 3-seed groups beside another training job: 13 and 17 min.
 defaults:
   - override /task: reacher
   - override /hydra/launcher: joblib
-note: "fig5_u80_5dof: Table 1 as printed (U=80, 2400 samples), 5 DOF, init none, 2 seeds (paper: 5)"
+note: "fig5_u80_5dof: Table 1 as printed (U=80, 2400 samples), 5 DOF, init none, 5 seeds"
 threads: 1
 task:
   n_dof: 5
 tracking:
   experiment: fig5_u80_5dof
-seeds: [0, 1]   # trained together in one process per job (dpnlab.seeds.group)
+seeds: [0, 1, 2, 3, 4]   # trained together in one process per job (dpnlab.seeds.group)
 hydra:
   launcher:
     n_jobs: 2
