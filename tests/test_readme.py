@@ -74,3 +74,23 @@ def test_slug_matches_githubs_anchors():
     assert slug("Seeds together (`seeds=[...]`), precision") == "seeds-together-seeds-precision"
     assert slug("Claims: verdicts computed from the store") == "claims-verdicts-computed-from-the-store"
     assert slug("Searching η with Optuna") == "searching-η-with-optuna"
+
+
+SPEAKS_OF_ITSELF = re.compile(r"\b(session|issue) #?\d|(?<![\w.])/(?:root|work)/\w", re.IGNORECASE)
+TEXT = {".py", ".md", ".yaml", ".yml", ".toml", ".json", ".txt", ".cfg", ".sh", ""}
+
+
+def test_the_repo_speaks_of_the_project():
+    """No working session, issue number or development machine's path in code, tests, configs or
+    docs (generated results included): they mean nothing to a reader of the repo."""
+    import subprocess
+    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    found = []
+    for name in files:
+        path = ROOT / name
+        if path.suffix not in TEXT or not path.is_file() or name.startswith(("CHANGELOG",)):
+            continue
+        for i, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            if SPEAKS_OF_ITSELF.search(line):
+                found.append(f"{name}:{i}: {line.strip()[:120]}")
+    assert not found, "\n".join(found[:40])

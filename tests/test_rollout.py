@@ -94,6 +94,7 @@ def test_rollout_replays_the_greedy_episode_with_the_envs_rewards(trained, rolle
     from dpnlab.envs import episode_seed
     record = json.loads((rolled.out / "rollout.json").read_text())
     assert record["run_id"] == trained.run_id
+    assert not record["checkpoint"].startswith("/") and record["checkpoint"].endswith("checkpoint.pt")
     assert record["reset_seed"] == episode_seed(loaded.cfg.seed, 2, 0)   # the strip `train` logs
     assert len(record["actions"]) == len(record["rewards"]) == STEPS
     observations, _, rewards = replay(loaded.cfg, record["reset_seed"], record["actions"])

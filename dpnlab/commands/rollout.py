@@ -51,6 +51,7 @@ from dpnlab.pictures.strips import (
 from dpnlab.rundir import CHECKPOINT, GROUP, JOB, ROLLOUT, SEED_DIRS, writable_target
 from dpnlab.seeds.precision import cpu_float_mode
 from dpnlab.store import lookup
+from dpnlab.store.archive import portable
 from dpnlab.store.tracking import Tracker, default_uri, sqlite_path
 from dpnlab.value_checks import key_values
 
@@ -226,7 +227,8 @@ def _rollout(args: dict[str, str], loaded: Loaded, agent, ep: Episode, out: Path
     strip = save_png(strip_image([tiles[k] for k in shown], title), out / "rollout_strip.png")
     gif = save_gif(tiles, out / "rollout.gif")
     record = out / "rollout.json"
-    record.write_text(json.dumps({"run_id": loaded.run_id, "checkpoint": loaded.state["path"],
+    # the checkpoint as a path of no machine (from its runs/ folder on): the record is committed beside reports
+    record.write_text(json.dumps({"run_id": loaded.run_id, "checkpoint": portable(str(loaded.state["path"])),
                                   "reset_seed": ep.seed, "actions": ep.actions, "rewards": ep.rewards,
                                   "strip_frames": shown, "gif_ms": GIF_MS}, indent=1))
     return {"figures": [strip, gif, record]}
