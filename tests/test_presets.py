@@ -102,3 +102,22 @@ def test_every_preset_starts_under_its_own_launcher(tmp_path: Path, preset: str)
     assert config["seeds"] == facts["seeds"]   # the preset's seeds: a group per job
     if facts["seeds"] is not None:
         assert {r["seed"] for r in table} == {",".join(map(str, facts["seeds"]))}
+
+
+def test_each_preset_says_which_reading_of_algorithm_1_it_runs():
+    """Both readings of Algorithm 1 stay selectable, so a preset says which it runs: per
+    episode (the text's; the DPP family's default) or per iteration (Table 1's N), matching its
+    lines. A preset built on another one (or an alias) inherits the reading of that one."""
+    conf = Path(__file__).resolve().parents[1] / "conf" / "experiment"
+    presets = {p.stem for p in conf.glob("*.yaml")}
+    for path in sorted(conf.glob("*.yaml")):
+        text = path.read_text()
+        defaults = text.split("defaults:", 1)[1] if "defaults:" in text else ""
+        built_on = [f"- {name}\n" for name in presets] + ["- /debug/", "- /hparams_search/"]
+        if any(b in defaults for b in built_on):
+            continue
+        stated = [line for line in text.splitlines() if line.startswith("# Algorithm 1 reading: ")]
+        assert len(stated) == 1, f"{path.name}: no '# Algorithm 1 reading: per episode|per iteration' line"
+        runs_iteration = "_iteration" in defaults or "update_every: iteration" in text
+        assert stated[0].startswith("# Algorithm 1 reading: per iteration" if runs_iteration
+                                    else "# Algorithm 1 reading: per episode"), (path.name, stated[0])

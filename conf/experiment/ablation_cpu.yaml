@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per episode (UpdatePNetwork after each of the M episodes, the text's;
+#   learn.update_every=episode, the DPP family's default: docs/runaway.md)
 # One change at a time from Dueling DPN on the 5-DOF reacher, to tell an implementation
 # fault from a budget effect. 13 min measured on 2 CPU cores (6 runs, the Sapphire-Rapids Xeon).
 # (conf/ablation/ has more variants, e.g. loss_threshold: add them to the list.)

@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per episode (UpdatePNetwork after each of the M episodes, the text's;
+#   learn.update_every=episode, the DPP family's default: docs/runaway.md)
 # Paper Fig. 11: folding a t-shirt (Table 3, Algorithm 3's reward), Dueling DPN vs Dueling
 # DQN with and without prior-policy initialisation, supervised and random reference lines.
 #   dpnlab sweep experiment=fig11_tshirt

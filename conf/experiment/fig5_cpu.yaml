@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per episode (UpdatePNetwork after each of the M episodes, the text's;
+#   learn.update_every=episode, the DPP family's default: docs/runaway.md)
 # Paper Fig. 5 sized for a laptop: about 70 minutes on 2 CPU cores (65 min measured here, 20 runs).
 #   dpnlab sweep experiment=fig5_cpu
 #   dpnlab report report.experiment=fig5_cpu

@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per episode (UpdatePNetwork after each of the M episodes, the text's;
+#   learn.update_every=episode, the DPP family's default: docs/runaway.md)
 # Paper Fig. 5 at Table 1 as printed, restricted to 5 DOF and init none: DPN,
 # Dueling DPN, DQN and Dueling DQN (per env step, Nature DQN), the paper's 5 seeds.
 #   dpnlab sweep experiment=fig5_u80_5dof

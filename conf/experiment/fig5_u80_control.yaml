@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per episode (UpdatePNetwork after each of the M episodes, the text's;
+#   learn.update_every=episode, the DPP family's default: docs/runaway.md)
 # The same-schedule control for the DPP family's runaway at Table 1's budget: DQN and Dueling
 # DQN under Algorithm 1's schedule and DPN's MSE loss (the `_episode` lines: only the target
 # differs from DPN/DDPN), 5-DOF reacher, U=80, per-episode updates (the reading Fig. 5's

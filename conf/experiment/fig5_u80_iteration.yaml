@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per iteration (Table 1's N target updates in one iteration;
+#   learn.update_every=iteration in the _iteration lines: docs/runaway.md)
 # Paper Fig. 5 at Table 1's budget (5 DOF, U=80, 2400 samples, init none) under Table 1's
 # reading of Algorithm 1: N = 2 target updates per *iteration* (learn.update_every=iteration,
 # 2,400 gradient steps an iteration), not the text's per-episode one (fig5_u80_5dof: 5x more

@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per episode (UpdatePNetwork after each of the M episodes, the text's;
+#   learn.update_every=episode, the DPP family's default: docs/runaway.md)
 # The budget effect on Fig. 5 and Fig. 7: U = 3, 10, 30, 80 epochs per target update
 # at Table 1's other values (2400 samples, 5 DOF, init none), DDPN and DPN, 2 seeds. Shows
 # whether "DDPN >= DPN" and the Fig. 7 verdict (bellman_error) change with U.

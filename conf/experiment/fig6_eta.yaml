@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per episode (UpdatePNetwork after each of the M episodes, the text's;
+#   learn.update_every=episode, the DPP family's default: docs/runaway.md)
 # Paper Fig. 6: effect of η on DPN and Dueling DPN, 5-DOF reacher, five repetitions.
 #   dpnlab sweep experiment=fig6_eta
 #   dpnlab sweep experiment=fig6_eta budget=cpu     (900 samples, U = 3: conf/budget/fig6_eta/cpu.yaml)

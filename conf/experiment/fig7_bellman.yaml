@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per episode (UpdatePNetwork after each of the M episodes, the text's;
+#   learn.update_every=episode, the DPP family's default: docs/runaway.md)
 # Paper Fig. 7: Bellman error (Eq. 18, per target update: `bellman_error`) over the first
 # 15 iterations, ten repetitions.   dpnlab sweep experiment=fig7_bellman
 defaults:

@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per episode (UpdatePNetwork after each of the M episodes, the text's;
+#   learn.update_every=episode, the DPP family's default: docs/runaway.md)
 # Paper Fig. 7 sized for a laptop (about 30 minutes on 2 CPU cores).
 #   dpnlab sweep experiment=fig7_bellman_cpu
 # Scaled down from `fig7_bellman`: 2 seeds (paper: 10), U = 3 (paper: 80). These are the

@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per episode (UpdatePNetwork after each of the M episodes, the text's;
+#   learn.update_every=episode, the DPP family's default: docs/runaway.md)
 # Paper Fig. 9: flipping a handkerchief (Table 2), Dueling DPN vs Dueling DQN, with and
 # without prior-policy initialisation, with the supervised and random reference lines.
 #   dpnlab sweep experiment=fig9_handkerchief

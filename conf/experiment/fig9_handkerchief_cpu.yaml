@@ -1,4 +1,6 @@
 # @package _global_
+# Algorithm 1 reading: per episode (UpdatePNetwork after each of the M episodes, the text's;
+#   learn.update_every=episode, the DPP family's default: docs/runaway.md)
 # Paper Fig. 9 sized for a laptop: 17 min measured on 2 CPU cores (6 runs, the Sapphire-Rapids
 # Xeon; the cloth simulation is most of it: ~0.3 s per pick-and-drop).
 #   dpnlab sweep experiment=fig9_handkerchief_cpu
