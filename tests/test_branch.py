@@ -167,8 +167,12 @@ def test_the_branch_table_lists_each_variant_with_its_growth_beside_the_source(s
     assert "learn.lr=0.001" in (tmp_path / "a" / "branches.md").read_text()
     again = cli(["branches", source.run_id, f"out={tmp_path / 'b'}"], source.cwd)   # by run id: the same files
     assert again.returncode == 0, again.stderr[-3000:]
-    for name in ("branches.csv", "branches.md"):
+    for name in ("branches.csv", "branches.md", "runs.csv"):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+    archived = pd.read_csv(tmp_path / "a" / "runs.csv")   # the table's runs, as an archive beside it
+    assert sorted(archived["run_id"]) == sorted({source.run_id, *branched.values()})
+    metrics = pd.read_csv(tmp_path / "a" / "metrics.csv.gz")
+    assert set(metrics.loc[metrics["run_id"] == branched["lr"], "key"]) >= {"update/out_max", "update/loss_last"}
 
 
 def test_growth_of_a_hand_made_store_is_the_geometric_mean_of_consecutive_ratios(tmp_path):

@@ -15,7 +15,8 @@ A runaway grows by 1.1–1.3 per target update (docs/runaway.md); the stable val
 Arguments: the source (its MLflow run id, its run dir or a checkpoint in it),
 ``tracking.uri=`` (default: the store its ``job.json`` names, else ``runs/mlflow.db``) and
 ``out=`` (default ``runs/branches/<source run id>/``), where ``branches.csv`` and
-``branches.md`` go. Bad input: one line, exit 2, nothing written. The output depends only on
+``branches.md`` go, beside the archive of the source and its branches (``runs.csv``,
+``metrics.csv.gz``: :func:`write_archive`). Bad input: one line, exit 2, nothing written. The output depends only on
 the store's contents (rows sorted, no times).
 """
 
@@ -30,12 +31,13 @@ from pathlib import Path
 import pandas as pd
 
 from dpnlab import console
+from dpnlab.commands import report
 from dpnlab.config import Config, to_flat_params
 from dpnlab.diagnostics import PREFIX
 from dpnlab.errors import ConfigError
 from dpnlab.jobs.branch import BRANCH_ITERATION, BRANCH_OF, BRANCH_SAMPLES
 from dpnlab.rundir import JOB
-from dpnlab.store import lookup
+from dpnlab.store import archive, lookup
 from dpnlab.store.tracking import default_uri, open_store, runs_root
 from dpnlab.value_checks import key_values
 
@@ -160,6 +162,14 @@ def markdown(table: pd.DataFrame, source_id: str) -> str:
     return "\n".join(head) + "\n" + body + "\n"
 
 
+def write_archive(client, run_ids: list[str], out: Path) -> list[Path]:
+    """The source's and the branches' runs as an archive beside the table (``runs.csv``,
+    ``metrics.csv.gz``, as a report writes one): the table is committed with the runs it was
+    computed from, and ``dpnlab import <out>`` puts them into any store to rebuild it."""
+    runs, _ = report.load(client, [client.get_run(run_id) for run_id in run_ids])
+    return archive.write(out, client, runs)
+
+
 def main(argv: list[str]) -> int:
     try:
         positional = [a for a in argv if "=" not in a]
@@ -169,7 +179,8 @@ def main(argv: list[str]) -> int:
         opts = dict(key_values([a for a in argv if "=" in a], KNOWN, "branches"))
         source_id, uri = _source(positional[0], opts.get("tracking.uri"))
         lookup.check_store(uri, source_id, key="branches")
-        table = branch_table(open_store(uri), source_id)
+        client = open_store(uri)
+        table = branch_table(client, source_id)
         if not len(table):
             raise ConfigError(f"branches: no run in {uri} is tagged {BRANCH_OF}={source_id} "
                               "(start one: dpnlab train branch=<its checkpoint> <change>)")
@@ -182,6 +193,7 @@ def main(argv: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "branches.csv", index=False)
     (out / "branches.md").write_text(markdown(table, source_id))
+    write_archive(client, sorted({source_id, *table["run"]}), out)
     shown = [r | {"run": r["run"][:8]} for r in _shown(table)]   # the files have the whole id
     console.console.print(console.table(f"branches of {source_id} ({len(table)} rows)", shown, list(shown[0])))
     console.console.print(f"branches: {out / 'branches.md'}, {out / 'branches.csv'}")
