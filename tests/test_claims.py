@@ -371,7 +371,7 @@ def test_command_one_row_per_claim_and_experiment(store, tmp_path, monkeypatch, 
     assert rows.loc["fig5_cpu", "note"] == "ddpn: 1 of 6 runs diverged"
     assert rows.loc["fig5_cpu", "budget"] == "I=3, U=3, 450 samples"
     assert rows.loc["fig5", "budget"] == "I=3, U=80, 450 samples"
-    assert rows.loc["fig5", "variant"] == "learn.epochs=80"
+    assert rows.loc["fig5", "variant"] == ""   # one U in its experiment: the budget column says which
     assert set(csv["claim"]) == {c.id for c in claims.CLAIMS}
     md = (out / "claims.md").read_text()
     for text in claims.RULES_TEXT.values():
@@ -380,7 +380,7 @@ def test_command_one_row_per_claim_and_experiment(store, tmp_path, monkeypatch, 
     assert len(verdicts) == 1 and "| holds " in verdicts[0] and "| yes " in verdicts[0]
     assert "mean of the last 3 iterations per seed" in md and "scored by its last finite values" in md
     err = capsys.readouterr().err
-    assert "learn.epochs (3, 80)" in err                         # the budgets kept apart, said so
+    assert "learn.epochs" not in err   # two budgets in two experiments: apart by experiment, no warning needed
     # the runs behind the verdicts are in the folder: imported into an empty store, the same claims
     assert import_runs.main([str(out), f"tracking.uri=sqlite:///{tmp_path / 'again.db'}"]) == 0
     again = tmp_path / "again"

@@ -184,10 +184,14 @@ def _missing(v) -> bool:
 
 
 def differing_keys(runs: pd.DataFrame) -> dict[str, list[str]]:
-    """Config params with two or more (non-missing) values inside one (task, n_dof, algo, init, η)
-    -> the values seen. A run that lacks a param (logged before it existed) differs in nothing."""
+    """Config params with two or more (non-missing) values inside one (experiment, task, n_dof,
+    algo, init, η) -> the values seen. A run that lacks a param (logged before it existed)
+    differs in nothing. Per experiment: two presets that run one algorithm two ways (Algorithm
+    1's two readings: ``learn.update_every`` episode | iteration) are apart by their experiment
+    already, and a key that differs only between them must not relabel every other line of
+    each (the per-step DQN's ``step`` would no longer share a context with the DPN lines)."""
     found: dict[str, set] = {}
-    base = [k for k in BASE if k in runs.columns]
+    base = [k for k in ["experiment", *BASE] if k in runs.columns]
     for key in _config_keys(runs):
         col = f"params.{key}"
         for _, g in runs.groupby(base, dropna=False):
