@@ -2,7 +2,7 @@
 
 Every new working directory (a user's first run there, every CLI test) starts a new sqlite store.
 MLflow creates one by running its schema migrations; dpnlab copies an empty migrated schema built
-once per MLflow version (dpnlab.store.tracking.schema_template). Measured, alternating in one run:
+once per MLflow version (dpnlab.store.sqlite_store.schema_template). Measured, alternating in one run:
 
 - ``open_store`` alone, in this process, on a new file: ``DPNLAB_CACHE_DIR=off`` (MLflow migrates)
   vs a warm cache (the copy);

@@ -25,7 +25,8 @@ from dpnlab.config import Config
 from dpnlab.envs import make_env
 from dpnlab.errors import ConfigError, size_text
 from dpnlab.rundir import writable_target
-from dpnlab.store.tracking import default_uri, runs_root, sqlite_path
+from dpnlab.store.sqlite_store import sqlite_path
+from dpnlab.store.tracking import default_uri, runs_root
 from dpnlab.value_checks import gl_error
 
 PROBE_SECONDS = 3.0           # one try at a tracking server (MLflow itself retries for minutes)

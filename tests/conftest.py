@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# The schema template of fresh MLflow stores (dpnlab.store.tracking.schema_template): one per test
+# The schema template of fresh MLflow stores (dpnlab.store.sqlite_store.schema_template): one per test
 # session's machine, shared by the xdist workers and the CLI subprocesses, never the user's ~/.cache.
 os.environ.setdefault("DPNLAB_CACHE_DIR", str(Path(tempfile.gettempdir()) / f"dpnlab-test-cache-{os.getuid()}"))
 

@@ -23,7 +23,7 @@ from mlflow.tracking import MlflowClient
 from dpnlab.commands import claims as claims_cmd
 from dpnlab.commands import import_runs, report
 from dpnlab.config import ReportConfig
-from dpnlab.store import archive
+from dpnlab.store import archive, archive_read
 
 T0 = 1_797_000_000_000          # ms
 STEPS = (150, 300, 450)
@@ -49,9 +49,9 @@ def _write(folder, runs: list[tuple[dict, list[tuple]]]):
     """runs.csv and metrics.csv.gz as dpnlab report writes them."""
     folder.mkdir(parents=True, exist_ok=True)
     table = pd.DataFrame([r for r, _ in runs]).fillna("")
-    table.to_csv(folder / archive.RUNS, index=False)
-    metrics = pd.DataFrame([m for _, ms in runs for m in ms], columns=list(archive.METRIC_COLUMNS))
-    metrics.to_csv(folder / archive.METRICS, index=False, compression={"method": "gzip", "mtime": 0})
+    table.to_csv(folder / archive_read.RUNS, index=False)
+    metrics = pd.DataFrame([m for _, ms in runs for m in ms], columns=list(archive_read.METRIC_COLUMNS))
+    metrics.to_csv(folder / archive_read.METRICS, index=False, compression={"method": "gzip", "mtime": 0})
     return folder
 
 
@@ -86,7 +86,7 @@ def content(uri: str) -> dict:
         tags = {k: v for k, v in r.data.tags.items() if not k.startswith("mlflow.")}
         hist = sorted((k, m.step, m.timestamp, repr(m.value)) for k in r.data.metrics
                       for m in client.get_metric_history(r.info.run_id, k))
-        held.setdefault(tags.get(archive.SOURCE_TAG, r.info.run_id), []).append(
+        held.setdefault(tags.get(archive_read.SOURCE_TAG, r.info.run_id), []).append(
             (exps[r.info.experiment_id], r.info.run_name, r.info.status, r.info.start_time, r.info.end_time,
              sorted(r.data.params.items()), sorted(tags.items()), hist))
     return held
@@ -170,7 +170,7 @@ def test_a_folder_archived_from_imported_runs_adds_no_copy(folders, tmp_path, mo
     again = tmp_path / "again"
     again.mkdir()
     archive.write(again, client, runs)                          # what dpnlab report writes over imported runs
-    table = pd.read_csv(again / archive.RUNS, dtype=str, keep_default_na=False)
+    table = pd.read_csv(again / archive_read.RUNS, dtype=str, keep_default_na=False)
     assert sorted(table["tags.dpnlab.source_run"]) == sorted(r["run_id"] for r, _ in (DDPN0, X_RUNNING, DQN0, DQN1,
                                                                                       DIVERGED))
     assert archive.import_dirs(first, [again]) == [(again, 0, 0, 5)]
@@ -187,7 +187,7 @@ def test_a_copy_tagged_by_an_older_import_is_one_run_with_its_original(tmp_path)
     archive.import_dirs(uri, [_write(tmp_path / "one", [DQN0])])
     client = MlflowClient(uri)
     (run,) = client.search_runs([client.get_experiment_by_name("fig5").experiment_id])
-    client.set_tag(run.info.run_id, archive.SOURCE_TAG, rearchived[0]["run_id"])   # as the older import did
+    client.set_tag(run.info.run_id, archive_read.SOURCE_TAG, rearchived[0]["run_id"])   # as the older import did
     assert archive.import_dirs(uri, [_write(tmp_path / "two", [rearchived])]) == [(tmp_path / "two", 0, 0, 1)]
     assert list(content(uri)) == [DQN0[0]["run_id"]]
 
@@ -196,10 +196,10 @@ def test_the_order_of_copies_is_total():
     def copy(status, n, end, name="x"):
         metrics = [("k", s, s, 0.5) for s in range(n)]
         info = {"experiment": "e", "name": name, "status": status, "start": 1, "end": end}
-        return archive._copy("id", info, {}, {}, metrics, "id")
+        return archive_read.canonical_copy("id", info, {}, {}, metrics, "id")
     ranked = [copy("RUNNING", 1, None), copy("SCHEDULED", 2, None), copy("KILLED", 1, 5), copy("FAILED", 1, 9),
               copy("FAILED", 3, 2), copy("FINISHED", 1, 1), copy("FINISHED", 2, 1), copy("FINISHED", 2, 3)]
-    assert sorted(reversed(ranked), key=archive.Copy.order) == ranked
+    assert sorted(reversed(ranked), key=archive_read.Copy.order) == ranked
     a, b = copy("FINISHED", 2, 3, "a"), copy("FINISHED", 2, 3, "b")
     assert a.order() != b.order() and (a.order() > b.order()) == (a.digest > b.digest)
     assert copy("FINISHED", 2, 3).order() == copy("FINISHED", 2, 3).order()
@@ -208,7 +208,7 @@ def test_the_order_of_copies_is_total():
 # ---------------------------------------------------------------------------------- damaged archives
 def _damage(folder, case: str) -> str:
     """Damage one file of ``folder``; the error expected after ``dpnlab: error: import: <file> ``."""
-    runs, metrics = folder / archive.RUNS, folder / archive.METRICS
+    runs, metrics = folder / archive_read.RUNS, folder / archive_read.METRICS
     text = runs.read_text()
     lines = text.splitlines(keepends=True)
     rows = [m.decode() for m in gzip.decompress(metrics.read_bytes()).splitlines(keepends=True)]
@@ -312,8 +312,8 @@ def test_a_store_that_is_no_mlflow_store_is_one_line_and_left_alone(case, folder
     ("<abs>/m.db", "<abs>/m.db"),
 ])
 def test_portable_paths(text, portable):
-    assert archive.portable(text) == portable
-    assert archive.portable(portable) == portable                  # archives written before read alike
+    assert archive_read.portable(text) == portable
+    assert archive_read.portable(portable) == portable                  # archives written before read alike
 
 
 def test_an_archive_carries_no_path_of_the_machine(tmp_path):
@@ -333,9 +333,9 @@ def test_an_archive_carries_no_path_of_the_machine(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     archive.write(out, client, runs)
-    text = (out / archive.RUNS).read_text()
+    text = (out / archive_read.RUNS).read_text()
     assert str(tmp_path) not in text and "/machine" not in text
-    row = pd.read_csv(out / archive.RUNS, dtype=str, keep_default_na=False).iloc[0]
+    row = pd.read_csv(out / archive_read.RUNS, dtype=str, keep_default_na=False).iloc[0]
     assert (row["params.tracking.uri"], row["params.tracking.artifacts"]) == ("sqlite:///runs/mlflow.db", "<abs>/art")
     assert (row["tags.out_dir"], row["tags.sweep_dir"]) == ("runs/sweeps/d/t/0-ddpn/seed0", "runs/sweeps/d/t")
     assert (row["tags.demo_source"], row["tags.overrides"]) == ("<abs>/demo.npz", "algo=ddpn resume=runs/c.pt")
@@ -344,10 +344,10 @@ def test_an_archive_carries_no_path_of_the_machine(tmp_path):
     # an archive written before, paths and all, is the same run as this one: importing both adds one
     old = tmp_path / "old"
     old.mkdir()
-    runs.drop(columns=[c for c in runs.columns if c not in archive.RUN_COLUMNS and not c.startswith(
-        ("params.", "tags."))]).to_csv(old / archive.RUNS, index=False)
-    shutil.copy(out / archive.METRICS, old / archive.METRICS)
-    assert "/machine" in (old / archive.RUNS).read_text()
+    runs.drop(columns=[c for c in runs.columns if c not in archive_read.RUN_COLUMNS and not c.startswith(
+        ("params.", "tags."))]).to_csv(old / archive_read.RUNS, index=False)
+    shutil.copy(out / archive_read.METRICS, old / archive_read.METRICS)
+    assert "/machine" in (old / archive_read.RUNS).read_text()
     target = f"sqlite:///{tmp_path / 'new.db'}"
     assert archive.import_dirs(target, [old, out]) == [(old, 1, 0, 0), (out, 0, 0, 1)]
     (copy,) = content(target)[run.info.run_id]

@@ -1,7 +1,7 @@
 """Parallel writers on ONE embedded sqlite store.
 
 Four processes open a *fresh* store at the same instant (with a fresh cache they race to build
-the schema template of dpnlab.store.tracking; with the cache off MLflow's schema creation and
+the schema template of dpnlab.store.sqlite_store; with the cache off MLflow's schema creation and
 alembic migrations race: "table alembic_version already exists", "duplicate column name"),
 then each logs many metric batches at the same time. Every value must arrive and no
 writer may fail on "database is locked".
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from dpnlab.store import tracking
+from dpnlab.store import sqlite_store, tracking
 
 WRITERS = 4
 ITERATIONS = 200
@@ -111,7 +111,7 @@ def test_retry_backs_off_on_locked_and_only_on_locked(monkeypatch):
 
 
 def _hold_lock(db: str, held, release) -> None:
-    from dpnlab.store.tracking import store_lock
+    from dpnlab.store.sqlite_store import store_lock
     with store_lock(Path(db)):
         held.set()
         release.wait(30)
@@ -128,7 +128,7 @@ def test_store_lock_is_exclusive_between_processes(tmp_path: Path):
         t0 = time.monotonic()
         import threading
         threading.Timer(1.0, release.set).start()
-        with tracking.store_lock(db):
+        with sqlite_store.store_lock(db):
             waited = time.monotonic() - t0
         assert waited >= 0.9, f"lock acquired after {waited:.2f}s while another process held it"
     finally:

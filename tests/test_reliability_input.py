@@ -250,11 +250,11 @@ def test_a_poisoned_store_template_never_poisons_a_store(tmp_path, monkeypatch, 
     copy stayed: the directory's store stayed broken with DPNLAB_CACHE_DIR=off too. Now the
     template is checked against this MLflow's head and tables; a copy MLflow cannot open is
     removed, with the template, and MLflow makes the store."""
-    from dpnlab.store import tracking
+    from dpnlab.store import sqlite_store, tracking
     _fake_template(tmp_path / "cache")
     monkeypatch.setenv("DPNLAB_CACHE_DIR", str(tmp_path / "cache"))
     if check == "the copy's open":            # a template that got past the check: the open catches it
-        monkeypatch.setattr(tracking, "_is_schema", lambda path: path.is_file())
+        monkeypatch.setattr(sqlite_store, "_is_schema", lambda path: path.is_file())
     for k, cache in enumerate([str(tmp_path / "cache"), "off"]):
         monkeypatch.setenv("DPNLAB_CACHE_DIR", cache)
         work = tmp_path / f"w{k}"

@@ -199,7 +199,7 @@ def test_ui_creates_a_fresh_store_under_the_store_lock(tmp_path, monkeypatch):
     """Without starting a server: ``dpnlab ui`` builds the schema through tracking.open_store
     (the lock training takes) before it becomes the MLflow server."""
     from dpnlab.commands import ui as ui_mod
-    from dpnlab.store.tracking import sqlite_path
+    from dpnlab.store.sqlite_store import sqlite_path
     seen = {}
 
     def fake_execve(path, cmd, env):

@@ -1,4 +1,4 @@
-"""A fresh sqlite store starts as a copy of a cached, migrated schema (dpnlab.store.tracking.schema_template).
+"""A fresh sqlite store starts as a copy of a cached, migrated schema (dpnlab.store.sqlite_store.schema_template).
 
 MLflow's own creation runs ~60 alembic migrations (5-12 s on 2 cores) for every new store; the
 copy must be the store MLflow would have made — same schema, same migration head, the Default

@@ -15,7 +15,8 @@ from pathlib import Path
 from dpnlab import console
 from dpnlab.errors import ConfigError
 from dpnlab.store import archive
-from dpnlab.store.tracking import resolve_uri, sqlite_path, sqlite_tables
+from dpnlab.store.sqlite_store import sqlite_path, sqlite_tables
+from dpnlab.store.tracking import resolve_uri
 
 USAGE = "dpnlab import DIR [DIR ...] [tracking.uri=URI]   (folders written by dpnlab report)"
 

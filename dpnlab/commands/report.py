@@ -29,7 +29,8 @@ from dpnlab.reporting.plots import FIGURES, notes
 from dpnlab.rundir import existing_parent, stamped_dir
 from dpnlab.store import archive
 from dpnlab.store.lookup import read_parent
-from dpnlab.store.tracking import Tracker, default_uri, git_commit, runs_root, sqlite_path
+from dpnlab.store.sqlite_store import sqlite_path
+from dpnlab.store.tracking import Tracker, default_uri, git_commit, runs_root
 from dpnlab.value_checks import key_values
 
 if TYPE_CHECKING:   # pandas, matplotlib, scipy, mlflow are imported once the arguments are good

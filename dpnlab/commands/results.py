@@ -35,7 +35,7 @@ from dpnlab.commands import report
 from dpnlab.errors import ConfigError
 from dpnlab.reporting import results_page
 from dpnlab.reporting.aggregate import summarize
-from dpnlab.store import archive
+from dpnlab.store import archive, archive_read
 
 USAGE = "dpnlab results [root=docs/results] [readme=README.md | readme=none] [since=<git revision>]"
 CLAIMS = "claims"                          # root's folder of the claims (never a preset)
@@ -71,7 +71,7 @@ def parse_args(argv: list[str]) -> tuple[Path, Path | None, str | None]:
 def folders(root: Path) -> tuple[list[Path], list[str]]:
     """(folders holding an archive, names of folders holding a report but no archive)."""
     subs = sorted(p for p in root.iterdir() if p.is_dir() and p.name != CLAIMS)
-    held = [p for p in subs if (p / archive.RUNS).exists() or (p / archive.METRICS).exists()]
+    held = [p for p in subs if (p / archive_read.RUNS).exists() or (p / archive_read.METRICS).exists()]
     stale = [p.name for p in subs if p not in held and (p / "summary.md").exists()]
     return held, stale
 
@@ -156,8 +156,9 @@ def build(root: Path, readme: Path | None, tmp: Path, since: str | None = None) 
     stage = tmp / "stage"
     built = {}
     for folder in held:
-        if folder.name not in set(pd.read_csv(folder / archive.RUNS, dtype=str, usecols=["experiment"])["experiment"]):
-            raise ConfigError(f"results: {folder / archive.RUNS} holds no run of the experiment {folder.name!r} "
+        experiments = pd.read_csv(folder / archive_read.RUNS, dtype=str, usecols=["experiment"])["experiment"]
+        if folder.name not in set(experiments):
+            raise ConfigError(f"results: {folder / archive_read.RUNS} holds no run of the experiment {folder.name!r} "
                               "(a folder of root is named after its preset)")
         built[folder.name] = rebuild_report(folder, uri, stage / folder.name)
     code = claims_cmd.main([f"tracking.uri={uri}", f"report.out={tmp / 'claims'}"])

@@ -51,8 +51,9 @@ from dpnlab.pictures.strips import (
 from dpnlab.rundir import CHECKPOINT, GROUP, JOB, ROLLOUT, SEED_DIRS, writable_target
 from dpnlab.seeds.precision import cpu_float_mode
 from dpnlab.store import lookup
-from dpnlab.store.archive import portable
-from dpnlab.store.tracking import Tracker, default_uri, sqlite_path
+from dpnlab.store.archive_read import portable
+from dpnlab.store.sqlite_store import sqlite_path
+from dpnlab.store.tracking import Tracker, default_uri
 from dpnlab.value_checks import key_values
 
 # the keys (key=value) each command takes

@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 import sys
 
-from dpnlab.store.tracking import default_uri, open_store, runs_root, sqlite_path
+from dpnlab.store.sqlite_store import sqlite_path
+from dpnlab.store.tracking import default_uri, open_store, runs_root
 
 
 def ui(argv: list[str]) -> int:

@@ -18,7 +18,8 @@ from dpnlab.config import Config, validate
 from dpnlab.errors import ConfigError
 from dpnlab.rundir import CHECKPOINT, JOB, PARENT
 from dpnlab.seed_run import read_checkpoint
-from dpnlab.store.tracking import default_uri, open_store, sqlite_path
+from dpnlab.store.sqlite_store import sqlite_path
+from dpnlab.store.tracking import default_uri, open_store
 
 
 def read_parent(sweep_dir: Path) -> dict | None:

@@ -3,38 +3,32 @@
 We talk to MLflow through :class:`mlflow.tracking.MlflowClient` (no global active-run state,
 so several runs in one process — tests, the basic launcher — cannot leak into each other).
 The default store is embedded sqlite under ``<cwd>/runs/`` with an *absolute* URI: MLflow 3
-would otherwise pick ``./mlruns`` depending on the working directory.
+would otherwise pick ``./mlruns`` depending on the working directory. The sqlite file itself (its
+state, its creation lock, the schema template a fresh one is copied from) is
+:mod:`dpnlab.store.sqlite_store`.
 """
 
 from __future__ import annotations
 
-import contextlib
-import functools
 import logging
-import os
 import random
-import shutil
-import sqlite3
 import subprocess
-import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
-import mlflow
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
 from dpnlab.errors import ConfigError, NoSpace, no_space_left
-from dpnlab.rundir import atomic_path, file_lock
 from dpnlab.store.held_stops import STORE, store_call
+from dpnlab.store.sqlite_store import drop_template, sqlite_path, start_from_template, store_lock, store_state
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 RETRY_SECONDS = 120.0
-LOCK_SECONDS = 300.0
 RETRIES = {"count": 0}   # "database is locked" retries in this process (tests and diagnostics read it)
 
 
@@ -74,33 +68,6 @@ def _retry(fn: Callable[[], T], what: str, where: Path | None = None) -> T:
                 delay = min(delay * 2, 2.0)
 
 
-def sqlite_path(uri: str) -> Path | None:
-    """The database file of a ``sqlite:///`` URI (None for servers and in-memory stores)."""
-    if not uri.startswith("sqlite:///"):
-        return None
-    path = uri.removeprefix("sqlite:///").split("?", 1)[0]
-    return None if path in ("", ":memory:") else Path(path)
-
-
-@contextlib.contextmanager
-def store_lock(db: Path) -> Iterator[None]:
-    """An exclusive lock on ``<db>.lock`` (``flock``): serialises the first-time creation of
-    the sqlite store between processes. MLflow creates the tables and runs its alembic
-    migrations when the first client touches a fresh file; two processes doing that at once
-    fail ("duplicate column name", "table already exists") — the race of a fresh
-    ``dpnlab sweep hydra/launcher=joblib``. Once the schema exists the lock is held only
-    for the cheap "all tables exist" check (:func:`dpnlab.rundir.file_lock`)."""
-    with contextlib.ExitStack() as held:
-        try:
-            held.enter_context(file_lock(Path(f"{db}.lock"), wait=LOCK_SECONDS, mode=0o644))
-        except TimeoutError:
-            raise
-        except OSError as err:   # a read-only folder: reading the store needs no lock (open_store), writing does
-            raise ConfigError(f"tracking.uri: cannot write the store {db} ({err.strerror}): a read-only store "
-                              "can be read, not written") from None
-        yield
-
-
 def git_commit(cwd: Path | None = None) -> str:
     """HEAD of the git checkout holding the dpnlab source (not of the working directory, which
     may be any folder or another repository); "unknown" for an installed wheel."""
@@ -132,19 +99,20 @@ def open_store(uri: str) -> MlflowClient:
     none, so a read-only store opens (``dpnlab report``/``claims``). A store still to be made
     is created (schema, migrations) under :func:`store_lock`: every dpnlab process that may
     create the store (training, ``dpnlab ui``) takes the same lock, so two never migrate one
-    fresh file at once. A fresh file starts as a copy of :func:`schema_template` (MLflow then
-    adds its Default experiment as it always does); a copy MLflow cannot open is removed with
-    the template, and MLflow creates the store itself."""
+    fresh file at once. A fresh file starts as a copy of
+    :func:`~dpnlab.store.sqlite_store.schema_template` (MLflow then adds its Default experiment
+    as it always does); a copy MLflow cannot open is removed with the template, and MLflow
+    creates the store itself."""
     db = sqlite_path(uri)
     if db is None:
         return MlflowClient(tracking_uri=uri)
-    if _store_state(db) == "store":
+    if store_state(db) == "store":
         return _client(uri)
     db.parent.mkdir(parents=True, exist_ok=True)
     with store_call(), store_lock(db):   # MlflowClient builds the store (schema, migrations) here
         copied = False
-        if _store_state(db) == "fresh":
-            copied = _start_from_template(db)
+        if store_state(db) == "fresh":
+            copied = start_from_template(db)
         try:
             return _client(uri)
         except ConfigError:
@@ -153,7 +121,7 @@ def open_store(uri: str) -> MlflowClient:
         log.warning("the store template made a store MLflow cannot open: it is removed, MLflow creates %s", db)
         _forget_engine(uri)
         db.unlink(missing_ok=True)
-        _drop_template()
+        drop_template()
         return _client(uri)
 
 
@@ -176,145 +144,6 @@ def _forget_engine(uri: str) -> None:
     except Exception as err:  # pragma: no cover  (an MLflow without the cache)
         log.debug("engine of %s not closed: %s", uri, err)
 
-
-def _store_state(db: Path) -> str:
-    """``fresh`` (no file, or an empty one), ``store`` (MLflow's tables are there) or ``partial``
-    (a store MLflow began and did not finish: it completes it). Read without writing; a file
-    that is not a store MLflow made is a :class:`ConfigError` (MLflow would add its tables to
-    any sqlite file, and fail on anything else with a traceback)."""
-    if db.is_dir():
-        raise ConfigError(f"tracking.uri: {db} is a folder, not a sqlite file")
-    if not db.exists() or db.stat().st_size == 0:
-        return "fresh"
-    try:
-        tables = sqlite_tables(db)
-    except sqlite3.Error as err:
-        raise ConfigError(f"tracking.uri: {db} is not an MLflow store ({err})") from None
-    expected = _schema()[0]
-    if expected and expected <= tables and "alembic_version" in tables:
-        return "store"
-    if tables and "alembic_version" not in tables and not tables & (expected or {"experiments", "runs"}):
-        raise ConfigError(f"tracking.uri: {db} is a sqlite file without MLflow's tables (not an MLflow store)")
-    return "partial"
-
-
-def sqlite_tables(db: Path) -> set[str]:
-    """The tables of the sqlite file ``db``, read without writing (``sqlite3.Error`` for a file
-    that is not a sqlite database)."""
-    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-    try:
-        return {name for (name,) in con.execute("select name from sqlite_master where type = 'table'")}
-    finally:
-        con.close()
-
-
-@functools.cache
-def _schema() -> tuple[frozenset[str], str | None]:
-    """This MLflow's tables (its ORM's: MLflow's own check of a store) and its migration head."""
-    try:
-        from mlflow.store.db.utils import Base, _get_latest_schema_revision  # imports every ORM module
-        return frozenset(Base.metadata.tables), _get_latest_schema_revision()
-    except Exception:  # pragma: no cover  (an MLflow without them: MLflow's own checks decide)
-        return frozenset(), None
-
-
-# ------------------------------------------------------------------ a fresh store in 0.1 s
-# MLflow creates a sqlite store by running its ~60 alembic migrations one by one: 5-12 s on a
-# 2-core CPU, for every new working directory (every test, every fresh clone's first run). The
-# schema depends only on the MLflow version, so it is built once per version, kept in the user's
-# cache and copied. Where the cache cannot be used (unwritable, DPNLAB_CACHE_DIR=off) MLflow
-# migrates the file itself, as before.
-CACHE_ENV = "DPNLAB_CACHE_DIR"
-
-
-def cache_dir() -> Path | None:
-    """``$DPNLAB_CACHE_DIR``, else ``$XDG_CACHE_HOME/dpnlab`` or ``~/.cache/dpnlab``; None for ``off``."""
-    chosen = os.environ.get(CACHE_ENV)
-    if chosen is not None:
-        return None if chosen.strip().lower() in ("", "off") else Path(chosen).expanduser()
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dpnlab"
-
-
-def schema_template() -> Path | None:
-    """An empty, fully migrated MLflow sqlite store for this MLflow version, without the Default
-    experiment (whose artifact location MLflow derives from the working directory at creation).
-    Built once, under its own lock, and written by rename: a template is never half-written."""
-    root = cache_dir()
-    if root is None:
-        return None
-    template = root / f"mlflow-{mlflow.__version__}-schema.db"
-    if _is_schema(template):
-        return template
-    root.mkdir(parents=True, exist_ok=True)
-    with store_lock(template):
-        if _is_schema(template):
-            return template
-        template.unlink(missing_ok=True)    # not a store (damaged by hand, a foreign file): rebuilt
-        build = Path(tempfile.mkdtemp(prefix=".build-", dir=root))
-        try:
-            MlflowClient(tracking_uri=f"sqlite:///{build / 'store.db'}")   # the migrations, once
-            src, dst = sqlite3.connect(build / "store.db"), sqlite3.connect(build / "schema.db")
-            try:
-                src.backup(dst)      # a consistent copy, whatever MLflow's engine still holds open
-                with dst:
-                    dst.execute("DELETE FROM experiments WHERE experiment_id = 0")
-            finally:
-                src.close()
-                dst.close()
-            os.replace(build / "schema.db", template)
-        finally:
-            shutil.rmtree(build, ignore_errors=True)
-    return template
-
-
-def _is_schema(path: Path) -> bool:
-    """``path`` is an intact sqlite file with this MLflow's tables at its migration head and no
-    experiment: a file that merely looks like one (an ``alembic_version`` row, an empty
-    ``experiments`` table) would be copied into every new store."""
-    if not path.is_file():
-        return False
-    try:
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-        try:
-            if con.execute("pragma quick_check").fetchone() != ("ok",):
-                return False
-            heads = [v for (v,) in con.execute("select version_num from alembic_version")]
-            tables = {name for (name,) in con.execute("select name from sqlite_master where type = 'table'")}
-            empty = con.execute("select count(*) from experiments").fetchone() == (0,)
-        finally:
-            con.close()
-    except sqlite3.Error:
-        return False
-    expected, head = _schema()
-    return len(heads) == 1 and (head is None or heads[0] == head) and expected <= tables and empty
-
-
-def _drop_template() -> None:
-    """Remove the template (it made a store MLflow could not open): the next fresh store rebuilds it."""
-    root = cache_dir()
-    if root is None:
-        return
-    template = root / f"mlflow-{mlflow.__version__}-schema.db"
-    try:
-        with store_lock(template):
-            template.unlink(missing_ok=True)
-    except (OSError, ConfigError) as err:
-        log.debug("store template %s not removed: %s", template, err)
-
-
-def _start_from_template(db: Path) -> bool:
-    """Put a copy of the schema template at ``db`` (by rename: a store is never half-copied);
-    True if it did. Any failure leaves ``db`` as it was, for MLflow to create the usual way."""
-    try:
-        template = schema_template()
-        if template is None:
-            return False
-        with atomic_path(db, suffix=".part") as part:
-            shutil.copyfile(template, part)
-        return True
-    except Exception as err:   # the cache is a shortcut, never a reason to fail
-        log.debug("store template not used (%s): MLflow creates %s", err, db)
-        return False
 
 
 class Tracker:
