@@ -8,7 +8,8 @@ its first and last target update, the epochs it ran and whether it diverged. Bes
 branches of each checkpoint iteration, the source itself over the same samples: the row of no
 change, which the variants are read against.
 
-*growth* is the geometric mean, over the run's consecutive target updates, of the ratio of
+*growth* (:func:`dpnlab.reporting.stability.growth`, also the results page's) is the
+geometric mean, over the run's consecutive target updates, of the ratio of
 max(|update/out_min|, |update/out_max|) from one to the next: (m_last / m_first)^(1/(n−1)).
 A runaway grows by 1.1–1.3 per target update (docs/runaway.md); the stable value scale, ≈ 1.
 
@@ -36,6 +37,7 @@ from dpnlab.config import Config, to_flat_params
 from dpnlab.diagnostics import PREFIX
 from dpnlab.errors import ConfigError
 from dpnlab.jobs.branch import BRANCH_ITERATION, BRANCH_OF, BRANCH_SAMPLES
+from dpnlab.reporting.stability import growth
 from dpnlab.rundir import JOB
 from dpnlab.store import archive, lookup
 from dpnlab.store.tracking import default_uri, open_store, runs_root
@@ -89,14 +91,6 @@ def _history(client, run_id: str) -> pd.DataFrame:
         points = client.get_metric_history(run_id, PREFIX + name)
         cols[name] = pd.Series({m.step: m.value for m in points}, dtype=float)
     return pd.DataFrame(cols).sort_index()
-
-
-def growth(updates: pd.DataFrame) -> float:
-    """Geometric mean of the ratio of max |P| between consecutive target updates (NaN below two)."""
-    size = updates[["out_min", "out_max"]].abs().max(axis=1, skipna=True).dropna()
-    if len(size) < 2 or not size.iloc[0] > 0:
-        return math.nan
-    return float((size.iloc[-1] / size.iloc[0]) ** (1.0 / (len(size) - 1)))
 
 
 def _row(iteration: int, variant: str, run, updates: pd.DataFrame) -> dict:
