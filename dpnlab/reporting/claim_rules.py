@@ -5,7 +5,8 @@ Each rule is a pure function of one *context* of the claims' summary DataFrame
 every statistic, ``<stat>_values``, and whether it diverged) and a :class:`Claim`; it returns a
 :class:`Result`, or ``None`` when the context holds no pair it can judge. Kept apart from the
 table of claims so that the paper's claims read as data and the rules are tested on hand-made
-summaries (``tests/test_claims.py``); the statistics are :mod:`dpnlab.reporting.verdict_stats`.
+summaries (``tests/test_claims.py``); the statistics are :mod:`dpnlab.reporting.verdict_stats`,
+the text of a line, a pair and the numbers beside them :mod:`dpnlab.reporting.claim_text`.
 
 Every rule can say "does not hold": a verdict is one of :data:`VERDICTS`, computed twice: with
 the diverged seeds scored (the verdict) and on the finished seeds alone (``survivors``, beside).
@@ -17,30 +18,28 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-from dpnlab.reporting.verdict_stats import (
-    ALPHA,
-    Difference,
-    contrast,
-    decide,
-    difference,
-    holm,
-    mean_interval,
-    relation,
+from dpnlab.reporting.claim_text import (
+    Pair,
+    beside_text,
+    diverged_flags,
+    label,
+    lines_text,
+    num_text,
+    p_text,
+    pair_text,
+    seeds_text,
+    values,
 )
+from dpnlab.reporting.verdict_stats import ALPHA, contrast, decide, difference, holm, relation
 
 Line = tuple[str, str]                                 # (algo, init); "*" matches any
 CONTEXT = ("experiment", "task", "n_dof", "variant")   # one budget of one experiment
 MIN_SEEDS = 5                                          # seeds a line needs for a decided verdict
 LARGE_ETA = 10.0                                       # "very large η" (the paper's grid ends at 20)
 ETA_RANGE = (0.01, 0.3)                                # "in a suitable range, i.e. [0.01, 0.3]"
-SHOWN = {"final_train": "final", "last_train": "last", "train_auc": "auc"}   # per-seed means shown beside
-# beside a Bellman-error claim: the other forms of Eq. 18 (fixed set raw and normalised, on D)
-SHOWN_BELLMAN = {"bellman_fixed_norm": "fixed set/|V|", "bellman_fixed": "fixed set raw", "bellman": "on D"}
-BESIDE = ("final_eval", "outcome_train", "success_train")                    # summary means, never judged on
 HOLDS, FAILS, NOT_SHOWN, FEW, NOT_MEASURED, CHANGES = (
     "holds", "does not hold", "not shown", "too few seeds", "not measured", "changes with U")
 VERDICTS = (HOLDS, FAILS, CHANGES, NOT_SHOWN, FEW, NOT_MEASURED)
@@ -95,76 +94,9 @@ def sides(rows: pd.DataFrame, claim: Claim) -> tuple[pd.DataFrame, pd.DataFrame]
     return a, b[~b["algo"].isin(claim.not_b)] if claim.not_b else b
 
 
-def label(r, with_u: bool = False) -> str:
-    """A summary row's line name (``algo``, ``+demo``, ``η=`` off the paper's 1); with ``with_u``
-    its U too, unless the line learns per env step (no U)."""
-    name = f"{r['algo']}+demo" if r["init"] == "demo" else str(r["algo"])
-    eta = r.get("eta")
-    name = name if eta is None or pd.isna(eta) or eta == 1.0 else f"{name} η={eta:g}"
-    u = r.get("epochs")
-    if with_u and not r.get("per_step") and u is not None and not pd.isna(u):
-        name = f"{name} U={u:g}"
-    return name
-
-
-def _num(v, fmt: str = "+.3f") -> str:
-    return "n/a" if v is None or pd.isna(v) else format(float(v), fmt)
-
-
-def diverged_flags(r) -> np.ndarray:
-    flags = r.get("seed_diverged")
-    return np.asarray(flags if isinstance(flags, tuple) else (), dtype=bool)
-
-
-def values(r, stat: str, scored: bool = True) -> np.ndarray:
-    """A line's per-seed values of ``stat`` (finite ones): every ended seed, or (``scored=False``)
-    the finished ones alone."""
-    v = r.get(f"{stat}_values")
-    v = np.asarray(v if isinstance(v, tuple) else (), dtype=float)
-    if not scored:
-        v = v[~diverged_flags(r)]
-    return v[np.isfinite(v)]
-
-
 def unstable(r) -> bool:
     flags = diverged_flags(r)
     return len(flags) >= MIN_SEEDS and 2 * int(flags.sum()) > len(flags)
-
-
-def seeds_text(r, with_u: bool = False) -> str:
-    """"ddpn 2 of 3": finished seeds of the ended ones (finished + diverged)."""
-    flags = diverged_flags(r)
-    return f"{label(r, with_u)} {len(flags) - int(flags.sum())} of {len(flags)}"
-
-
-def line_text(r, stat: str, with_u: bool = False) -> str:
-    """"ddpn -0.706 [-0.81, -0.60] (-0.712, -0.700, -0.805†)": the mean over scored seeds, its
-    t interval and the seeds' values in seed order († diverged, scored by its last finite values)."""
-    v = r.get(f"{stat}_values")
-    v = v if isinstance(v, tuple) else ()
-    seeds = ", ".join(_num(x) + ("†" if d else "") for x, d in zip(v, diverged_flags(r)))
-    fin = values(r, stat)
-    lo, hi = mean_interval(fin)
-    ci = "" if pd.isna(lo) else f" [{_num(lo)}, {_num(hi)}]"
-    return f"{label(r, with_u)} {_num(fin.mean() if len(fin) else np.nan)}{ci} ({seeds or 'no seed'})"
-
-
-def lines_text(rows: pd.DataFrame, stat: str, with_u: bool = False) -> str:
-    return "; ".join(line_text(r, stat, with_u) for _, r in rows.iterrows())
-
-
-def beside_text(rows: pd.DataFrame, stat: str, with_u: bool = False) -> str:
-    """Per line, the other per-seed statistics' means and the summary's eval and outcomes."""
-    out = []
-    for _, r in rows.iterrows():
-        parts = [f"{name} {_num(values(r, s).mean() if len(values(r, s)) else np.nan, '.3g')}"
-                 for s, name in (SHOWN_BELLMAN if stat.startswith("bellman") else SHOWN).items() if s != stat]
-        for s in BESIDE:
-            name = {"final_eval": "eval", "outcome_train": f"train {r.get('outcome', 'outcome')}",
-                    "success_train": "train success"}[s]
-            parts.append(f"{name} {_num(r.get(f'{s}_mean'), '.3g')}")
-        out.append(f"{label(r, with_u)}: {', '.join(parts)}")
-    return "; ".join(out)
 
 
 def diverged_note(rows: pd.DataFrame, with_u: bool = False) -> str:
@@ -179,15 +111,6 @@ def diverged_note(rows: pd.DataFrame, with_u: bool = False) -> str:
 
 
 # ---------------------------------------------------------------------------------- pairs
-@dataclass(frozen=True)
-class Pair:
-    x: str
-    y: str
-    d: Difference
-    rel: str          # above, below, level, too few seeds, not measured
-    where: str = ""   # "U=3" in a scan
-
-
 def judge(pairs: list[tuple], stat: str, scored: bool = True, with_u: bool = False) -> list[Pair]:
     """``pairs``: (a row, b row[, where]); each pair's difference, the testable ones (both lines
     with :data:`MIN_SEEDS` values) decided together (:func:`dpnlab.reporting.verdict_stats.decide`)."""
@@ -200,17 +123,6 @@ def judge(pairs: list[tuple], stat: str, scored: bool = True, with_u: bool = Fal
         status.append("" if ok else NOT_MEASURED if not len(a) or not len(b) else FEW)
     return [Pair(label(p[0], with_u), label(p[1], with_u), d, d.relation or s, p[2] if len(p) > 2 else "")
             for p, d, s in zip(pairs, decide(diffs, tested), status)]
-
-
-def p_text(p: float) -> str:
-    return "< 0.001" if p < 0.001 else f"{p:.3f}"
-
-
-def pair_text(p: Pair) -> str:
-    d = p.d
-    ci = "" if pd.isna(d.lo) else f" [{_num(d.lo)}, {_num(d.hi)}]"
-    test = "" if pd.isna(d.p_holm) else f", p {p_text(d.p)}, Holm {p_text(d.p_holm)}"
-    return f"{p.x} − {p.y} {_num(d.diff)}{ci}, P(A>B) {_num(d.poi, '.2f')}{test}: {p.rel}"
 
 
 def outcome(rels: list[str], expect: str, shaky: bool = False) -> str:
@@ -341,8 +253,8 @@ def rule_dof_trend(rows: pd.DataFrame, claim: Claim) -> Result | None:
 
     def text(cell):
         est, lo, hi, _ = contrast(*gap(cell))
-        ci = "" if pd.isna(lo) else f" [{_num(lo)}, {_num(hi)}]"
-        return f"{cell[0]} DOF: gap {_num(est)}{ci} ({cell[3]}: {lines_text(pd.concat(cell[1:3]), claim.stat)})"
+        ci = "" if pd.isna(lo) else f" [{num_text(lo)}, {num_text(hi)}]"
+        return f"{cell[0]} DOF: gap {num_text(est)}{ci} ({cell[3]}: {lines_text(pd.concat(cell[1:3]), claim.stat)})"
     numbers = "; ".join(map(text, cells))
     if len(cells) < 2:
         return Result(NOT_MEASURED, numbers, note="one DOF only", used=used)
@@ -363,7 +275,8 @@ def rule_dof_trend(rows: pd.DataFrame, claim: Claim) -> Result | None:
     verdict = outcome(rels, "above", bool(shaky))
     survivors = outcome(steps(False)[2], "above")
     word = {"above": "grows", "below": "shrinks", "level": "level"}
-    pairs = "; ".join(f"{w}: change of the gap {_num(e)}" + ("" if pd.isna(lo) else f" [{_num(lo)}, {_num(hi)}]")
+    pairs = "; ".join(f"{w}: change of the gap {num_text(e)}"
+                      + ("" if pd.isna(lo) else f" [{num_text(lo)}, {num_text(hi)}]")
                       + ("" if pd.isna(q) else f", p {p_text(p)}, Holm {p_text(q)}") + f": {word.get(r, r)}"
                       for (w, e, lo, hi, p), q, r in zip(out, adj, rels))
     note = [f"{x} unstable: the claim needs its lead" for x in shaky] + [diverged_note(used)]

@@ -36,9 +36,9 @@ from dpnlab.reporting.claim_rules import (
     Claim,
     Line,
     Result,
-    seeds_text,
     sides,
 )
+from dpnlab.reporting.claim_text import seeds_text
 from dpnlab.reporting.verdict_stats import ALPHA
 
 DPNS: tuple[Line, ...] = (("ddpn", "none"), ("dpn", "none"))

@@ -23,7 +23,7 @@ from pathlib import Path
 import pandas as pd
 
 from dpnlab.reporting import aggregate, stability, verdict_stats
-from dpnlab.reporting.claim_rules import label
+from dpnlab.reporting.claim_text import label
 from dpnlab.reporting.plots import notes
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
