@@ -101,6 +101,7 @@ def test_the_results_page_prints_the_table_the_rule_and_its_outcome():
     built = {"fig5_u80_5dof": results_page.Rebuilt("fig5_u80_5dof", runs, metrics, pd.DataFrame())}
     text = "\n".join(results_page.stability_block(built))
     assert "| episode | dpn | 1 | 0 | 1 | 0 | 2.000 | 8.0 | 0.08 |" in text
+    assert "| last max \\|P\\| |" in text          # a header's pipe would split the table
     assert stability.RULE in text
     assert "**Outcome: not decided: ended seeds dpn per episode 1 of 3, ddpn per episode 0 of 3" in text
     assert results_page.stability_block({}) == []
