@@ -192,7 +192,8 @@ def _composed(overrides: list[str], config: str, budget: bool = True):
     finally:
         GlobalHydra.instance().clear()
     if budget:
-        check_budget(OmegaConf.to_container(cfg.hydra.runtime.choices))
+        check_budget(OmegaConf.to_container(cfg.hydra.runtime.choices),
+                     OmegaConf.to_container(cfg.hydra.overrides.task))   # unresolved: ${hydra:...} lines
     return cfg
 
 

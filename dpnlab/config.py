@@ -312,7 +312,8 @@ def compose(overrides: list[str] | None = None) -> Config:
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module="dpnlab_conf", version_base=None):
         cfg = hydra_compose("config", overrides=list(overrides or []), return_hydra_config=True)
-    check_budget(OmegaConf.to_container(cfg.hydra.runtime.choices))
+    check_budget(OmegaConf.to_container(cfg.hydra.runtime.choices),
+                 OmegaConf.to_container(cfg.hydra.overrides.task))   # unresolved: ${hydra:...} lines
     with open_dict(cfg):
         del cfg["hydra"]
     return validate(cfg)

@@ -21,11 +21,21 @@ import gymnasium as gym
 from dpnlab.errors import ConfigError
 
 
-def check_budget(choices: dict[str, Any]) -> None:
+def check_budget(choices: dict[str, Any], given: list[str] | tuple[str, ...] = ()) -> None:
     """``budget=<b>`` other than ``paper`` needs the preset's own ``conf/budget/<preset>/<b>.yaml``
     (its defaults list names it): a preset without one would silently run at the paper's budget.
-    ``choices`` is Hydra's ``hydra.runtime.choices``."""
+    And an alias that fixes its preset's budget (``experiment=fig6_eta_cpu`` is
+    ``experiment=fig6_eta budget=cpu``) refuses a ``budget=`` that contradicts it, which would
+    otherwise be ignored. ``choices`` is Hydra's ``hydra.runtime.choices``; ``given`` the
+    command line's overrides (``hydra.overrides.task``)."""
     budget = choices.get("budget") or "paper"
+    asked = [o.split("=", 1)[1] for o in given if o.split("=", 1)[0].lstrip("+") == "budget" and "=" in o]
+    fixed = {k: v for k, v in choices.items() if k.startswith("budget/") and v not in (None, budget)}
+    if asked and fixed:
+        preset = choices.get("experiment")
+        base = next(iter(fixed)).split("/", 1)[1].split("@", 1)[0]
+        raise ConfigError(f"budget: experiment={preset} is experiment={base} budget={next(iter(fixed.values()))} "
+                          f"(an alias): budget={asked[-1]} contradicts it; give experiment={base} budget={asked[-1]}")
     if budget == "paper" or any(k.startswith("budget/") and v == budget for k, v in choices.items()):
         return
     preset = choices.get("experiment")

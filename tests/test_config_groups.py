@@ -110,6 +110,24 @@ def test_a_budget_the_preset_lacks_is_refused(overrides: str, line: str):
     assert cli.check_overrides(overrides.split()) == line
 
 
+@pytest.mark.parametrize(("overrides", "line"), [
+    ("experiment=fig6_eta_cpu budget=paper",
+     "budget: experiment=fig6_eta_cpu is experiment=fig6_eta budget=cpu (an alias): budget=paper contradicts it; "
+     "give experiment=fig6_eta budget=paper"),
+    ("experiment=fig11_tshirt_cpu budget=paper",
+     "budget: experiment=fig11_tshirt_cpu is experiment=fig11_tshirt budget=cpu (an alias): budget=paper "
+     "contradicts it; give experiment=fig11_tshirt budget=paper"),
+])
+def test_an_alias_refuses_a_budget_that_contradicts_it(overrides: str, line: str):
+    with pytest.raises(ConfigError) as err:
+        compose_validated(overrides.split())
+    assert str(err.value) == line
+    assert cli.check_overrides(overrides.split()) == line
+    # the alias alone, or with the budget it already is, composes as before
+    alias = overrides.split()[0]
+    assert cli.check_overrides([alias]) is None and cli.check_overrides([alias, "budget=cpu"]) is None
+
+
 def test_a_sweep_is_refused_when_one_of_its_presets_lacks_the_budget():
     line = cli.check_overrides(["experiment=fig6_eta,fig5", "budget=cpu"], multirun=True)
     assert line is not None and line.startswith("budget: experiment=fig5 has no cpu budget")
