@@ -74,15 +74,19 @@ def test_the_rule_waits_for_its_seeds_and_names_what_is_missing():
     t = _t([("episode", "dpn", 2, 2, 1.0), ("episode", "ddpn", 2, 1, 1.0),
             ("iteration", "dpn", 5, 0, 1.0), ("iteration", "ddpn", 3, 1, 1.0)])
     assert stability.choice(t) == "not decided: ended seeds ddpn per iteration 4 of 5"
+    assert stability.chosen(t) is None
+    assert stability.choice(stability.table(pd.DataFrame(), pd.DataFrame())).startswith("not decided: ended seeds dpn")
 
 
 def test_the_rule_chooses_the_smaller_diverged_share():
     t = _t([("episode", "dpn", 2, 2, 1.0), ("episode", "ddpn", 2, 1, 1.0),      # 3 of 7 diverged
             ("iteration", "dpn", 4, 1, 1.2), ("iteration", "ddpn", 5, 0, 1.2)])  # 1 of 10
     assert stability.choice(t).startswith("per iteration (Table 1's N): diverged 43% per episode vs 10% per iteration")
+    assert stability.chosen(t) == "iteration"
     t = _t([("episode", "dpn", 3, 0, 1.2), ("episode", "ddpn", 3, 0, 1.2),
             ("iteration", "dpn", 4, 1, 1.0), ("iteration", "ddpn", 5, 0, 1.0)])
     assert stability.choice(t).startswith("per episode (the text's): diverged 0% per episode vs 10%")
+    assert stability.chosen(t) == "episode"
 
 
 def test_ties_go_to_the_lower_growth_then_to_the_text():
@@ -105,3 +109,14 @@ def test_the_results_page_prints_the_table_the_rule_and_its_outcome():
     assert stability.RULE in text
     assert "**Outcome: not decided: ended seeds dpn per episode 1 of 3, ddpn per episode 0 of 3" in text
     assert results_page.stability_block({}) == []
+
+
+def test_table_1_names_both_readings_and_marks_the_stable_one():
+    runs, metrics = _runs_and_metrics(
+        [("episode", a, "diverged", [1.0, 2.0]) for a in ("dpn", "ddpn") for _ in range(3)]
+        + [("iteration", a, "finished", [1.0, 1.0]) for a in ("dpn", "ddpn") for _ in range(5)])
+    built = {"fig5_u80_5dof": results_page.Rebuilt("fig5_u80_5dof", runs, metrics, pd.DataFrame())}
+    assert results_page._preset_cell("fig5_u80_5dof", built) == (
+        "`fig5_u80_5dof` (per episode), `fig5_u80_iteration` (per iteration, the stable reading)")
+    assert results_page._preset_cell("fig5_u80_5dof", {}).endswith("; the stable reading: not decided")
+    assert results_page._preset_cell("fig9_handkerchief", built) == "`fig9_handkerchief`"

@@ -232,8 +232,7 @@ def stability_block(built: dict[str, Rebuilt]) -> list[str]:
     here = [built[p] for p in stability.PRESETS if p in built]
     if not here:
         return []
-    t = stability.table(pd.concat([b.runs for b in here], ignore_index=True),
-                        pd.concat([b.metrics for b in here], ignore_index=True))
+    t = _reading_table(built)
     rows = [[r["reading"], r["algo"], r["runs"], r["finished"], r["diverged"], r["stopped"],
              _num(r["late_growth"], ".3f"), _num(r["last_size"], ".1f"), _num(r["max_loss"], ".3g")]
             for r in t.to_dict("records")]
@@ -257,8 +256,26 @@ def _head(built: dict[str, Rebuilt], stale: list[str]) -> list[str]:
             ""]
 
 
+def _reading_table(built: dict[str, Rebuilt]) -> pd.DataFrame:
+    here = [built[p] for p in stability.PRESETS if p in built]
+    if not here:
+        return stability.table(pd.DataFrame(), pd.DataFrame())
+    return stability.table(pd.concat([b.runs for b in here], ignore_index=True),
+                           pd.concat([b.metrics for b in here], ignore_index=True))
+
+
+def _preset_cell(preset: str, built: dict[str, Rebuilt]) -> str:
+    """A table's preset; Table 1's as printed is two presets, one per reading of Algorithm 1,
+    and the one the stability rule picked is marked (:mod:`dpnlab.reporting.stability`)."""
+    if preset not in stability.READINGS:
+        return f"`{preset}`"
+    won = stability.chosen(_reading_table(built))
+    cells = [f"`{p}` (per {r}{', the stable reading' if r == won else ''})" for p, r in stability.READINGS.items()]
+    return ", ".join(cells) + ("" if won else "; the stable reading: not decided")
+
+
 def _tail(built: dict[str, Rebuilt], change_log: str) -> list[str]:
-    tables = [[t, task, f"`{p}`", budget(built[p].summary) if p in built else "not yet rebuilt",
+    tables = [[t, task, _preset_cell(p, built), budget(built[p].summary) if p in built else "not yet rebuilt",
                len(built[p].summary) if p in built else "—"] for t, task, p in TABLES]
     return ["## Tables 1–3: the paper's budgets", "",
             _table(["table", "task", "preset (as printed)", "budget run", "lines"], tables), "",

@@ -86,7 +86,10 @@ def table(runs: pd.DataFrame, metrics: pd.DataFrame) -> pd.DataFrame:
     """One row per (reading, algo) of the runs at U=80: runs, finished, diverged, stopped, the
     median late growth and last max |P| over the runs that logged them, the largest last-epoch loss."""
     rows = []
-    runs = runs[pd.to_numeric(runs.get("params.learn.epochs"), errors="coerce") == U]
+    if "params.learn.epochs" in runs:
+        runs = runs[pd.to_numeric(runs["params.learn.epochs"], errors="coerce") == U]
+    else:
+        runs = runs.iloc[0:0]
     for r in runs.to_dict("records"):
         upd = updates_of(metrics, r["run_id"])
         size = upd[["out_min", "out_max"]].abs().max(axis=1).dropna() if {"out_min", "out_max"} <= set(upd) else []
@@ -108,6 +111,12 @@ def table(runs: pd.DataFrame, metrics: pd.DataFrame) -> pd.DataFrame:
                     "late_growth": med(g["late_growth"]), "last_size": med(g["last_size"]),
                     "max_loss": float(g["max_loss"].max()) if g["max_loss"].notna().any() else math.nan})
     return pd.DataFrame(out)
+
+
+def chosen(t: pd.DataFrame) -> str | None:
+    """The reading :data:`RULE` picks (``episode`` or ``iteration``), None while not decided."""
+    text = choice(t)
+    return next((r for r, name in TEXTS.items() if text.startswith(name)), None)
 
 
 def choice(t: pd.DataFrame) -> str:
