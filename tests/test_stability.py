@@ -120,3 +120,6 @@ def test_table_1_names_both_readings_and_marks_the_stable_one():
         "`fig5_u80_5dof` (per episode), `fig5_u80_iteration` (per iteration, the stable reading)")
     assert results_page._preset_cell("fig5_u80_5dof", {}).endswith("; the stable reading: not decided")
     assert results_page._preset_cell("fig9_handkerchief", built) == "`fig9_handkerchief`"
+    assert results_page._shown_preset("fig5_u80_5dof", built) == "fig5_u80_iteration"   # its budget and lines
+    assert results_page._shown_preset("fig5_u80_5dof", {}) == "fig5_u80_5dof"
+    assert results_page._shown_preset("fig9_handkerchief", built) == "fig9_handkerchief"

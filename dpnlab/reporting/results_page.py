@@ -274,9 +274,17 @@ def _preset_cell(preset: str, built: dict[str, Rebuilt]) -> str:
     return ", ".join(cells) + ("" if won else "; the stable reading: not decided")
 
 
+def _shown_preset(preset: str, built: dict[str, Rebuilt]) -> str:
+    """The preset whose budget and lines a table's row shows: Table 1's stable reading once decided."""
+    won = stability.chosen(_reading_table(built)) if preset in stability.READINGS else None
+    return next((p for p, r in stability.READINGS.items() if r == won), preset)
+
+
 def _tail(built: dict[str, Rebuilt], change_log: str) -> list[str]:
-    tables = [[t, task, _preset_cell(p, built), budget(built[p].summary) if p in built else "not yet rebuilt",
-               len(built[p].summary) if p in built else "—"] for t, task, p in TABLES]
+    shown = {p: _shown_preset(p, built) for _, _, p in TABLES}
+    tables = [[t, task, _preset_cell(p, built), budget(built[shown[p]].summary) if shown[p] in built
+               else "not yet rebuilt", len(built[shown[p]].summary) if shown[p] in built else "—"]
+              for t, task, p in TABLES]
     return ["## Tables 1–3: the paper's budgets", "",
             _table(["table", "task", "preset (as printed)", "budget run", "lines"], tables), "",
             "## What this rebuild changed", "", "The verdict rows of the claims table this rebuild replaced, against "
