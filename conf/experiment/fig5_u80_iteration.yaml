@@ -8,8 +8,9 @@
 # under this schedule and DPN's loss (the _iteration lines: only the target differs), 5 seeds
 # a line, the paper's repetitions. Why both readings: docs/runaway.md.
 #   dpnlab sweep experiment=fig5_u80_iteration
-# Not yet measured as a whole: ≈ 1/5 of fig5_u80_5dof's per-seed update time (≈ 20 min a DPN
-# seed on one core here, estimated from the per-episode runs).
+# Measured on one core of the 2-vCPU AMD EPYC kind, beside another job: a DPN seed 16-29 min, a
+# DDPN seed 20-35 min, a dqn_iteration seed ≈ 21 min, the per-step DQN and Dueling DQN lines
+# 11 and 9 min for their 5 seeds (docs/experiment-log.md).
 defaults:
   - override /task: reacher
   - override /hydra/launcher: joblib
