@@ -9,7 +9,7 @@
 # a line, the paper's repetitions. Why both readings: docs/runaway.md.
 #   dpnlab sweep experiment=fig5_u80_iteration
 # Measured on one core of the 2-vCPU AMD EPYC kind, beside another job: a DPN seed 16-29 min, a
-# DDPN seed 20-35 min, a dqn_iteration seed ≈ 21 min, the per-step DQN and Dueling DQN lines
+# DDPN seed 20-35 min, a dqn_iteration seed 14-18 min, the per-step DQN and Dueling DQN lines
 # 11 and 9 min for their 5 seeds (docs/experiment-log.md).
 defaults:
   - override /task: reacher
