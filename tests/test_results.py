@@ -147,8 +147,10 @@ def test_every_verdict_row_is_on_the_page_and_in_the_readme_block(built):
     block = readme.split(results_page.BEGIN)[1].split(results_page.END)[0]
     lines = [ln for ln in block.splitlines() if ln.startswith("- **")]
     where = lambda r: r["experiment"] + (f" [{r['variant']}]" if r["variant"] else "")
-    assert lines == [f"- **{r['verdict']}** `{r['claim']}` ({r['text']}): {where(r)}; seeds {r['seeds']}"
-                     for r in claims.to_dict("records")]
+    assert lines == [f"- **{r['verdict']}** `{r['claim']}` ({r['text']}): {where(r)}; "
+                     f"seeds {results_page.seed_range(r['seeds'])}" for r in claims.to_dict("records")]
+    assert results_page.seed_range("ddpn 2 of 3, dpn η=0.1 5 of 5, dqn 4 of 5") == "2–5"
+    assert results_page.seed_range("ddpn 5 of 5, dpn 5 of 5") == "5" and results_page.seed_range("—") == "—"
     assert "[docs/results/README.md](docs/results/README.md)" in block
     head, tail = readme.split(results_page.BEGIN)[0], readme.split(results_page.END)[1]
     assert head == README.split(results_page.BEGIN)[0] and tail == README.split(results_page.END)[1]
