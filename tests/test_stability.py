@@ -116,10 +116,10 @@ def test_table_1_names_both_readings_and_marks_the_stable_one():
         [("episode", a, "diverged", [1.0, 2.0]) for a in ("dpn", "ddpn") for _ in range(3)]
         + [("iteration", a, "finished", [1.0, 1.0]) for a in ("dpn", "ddpn") for _ in range(5)])
     built = {"fig5_u80_5dof": results_page.Rebuilt("fig5_u80_5dof", runs, metrics, pd.DataFrame())}
-    assert results_page._preset_cell("fig5_u80_5dof", built) == (
+    assert results_page._preset_cell("fig5_u80_5dof", stability.chosen(results_page._reading_table(built))) == (
         "`fig5_u80_5dof` (per episode), `fig5_u80_iteration` (per iteration, the stable reading)")
-    assert results_page._preset_cell("fig5_u80_5dof", {}).endswith("; the stable reading: not decided")
-    assert results_page._preset_cell("fig9_handkerchief", built) == "`fig9_handkerchief`"
-    assert results_page._shown_preset("fig5_u80_5dof", built) == "fig5_u80_iteration"   # its budget and lines
-    assert results_page._shown_preset("fig5_u80_5dof", {}) == "fig5_u80_5dof"
-    assert results_page._shown_preset("fig9_handkerchief", built) == "fig9_handkerchief"
+    assert results_page._preset_cell("fig5_u80_5dof", None).endswith("; the stable reading: not decided")
+    assert results_page._preset_cell("fig9_handkerchief", "iteration") == "`fig9_handkerchief`"
+    assert results_page._shown_preset("fig5_u80_5dof", "iteration") == "fig5_u80_iteration"   # its budget and lines
+    assert results_page._shown_preset("fig5_u80_5dof", None) == "fig5_u80_5dof"
+    assert results_page._shown_preset("fig9_handkerchief", "iteration") == "fig9_handkerchief"

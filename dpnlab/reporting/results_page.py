@@ -264,25 +264,26 @@ def _reading_table(built: dict[str, Rebuilt]) -> pd.DataFrame:
                            pd.concat([b.metrics for b in here], ignore_index=True))
 
 
-def _preset_cell(preset: str, built: dict[str, Rebuilt]) -> str:
+def _preset_cell(preset: str, won: str | None) -> str:
     """A table's preset; Table 1's as printed is two presets, one per reading of Algorithm 1,
     and the one the stability rule picked is marked (:mod:`dpnlab.reporting.stability`)."""
     if preset not in stability.READINGS:
         return f"`{preset}`"
-    won = stability.chosen(_reading_table(built))
     cells = [f"`{p}` (per {r}{', the stable reading' if r == won else ''})" for p, r in stability.READINGS.items()]
     return ", ".join(cells) + ("" if won else "; the stable reading: not decided")
 
 
-def _shown_preset(preset: str, built: dict[str, Rebuilt]) -> str:
+def _shown_preset(preset: str, won: str | None) -> str:
     """The preset whose budget and lines a table's row shows: Table 1's stable reading once decided."""
-    won = stability.chosen(_reading_table(built)) if preset in stability.READINGS else None
+    if preset not in stability.READINGS:
+        return preset
     return next((p for p, r in stability.READINGS.items() if r == won), preset)
 
 
 def _tail(built: dict[str, Rebuilt], change_log: str) -> list[str]:
-    shown = {p: _shown_preset(p, built) for _, _, p in TABLES}
-    tables = [[t, task, _preset_cell(p, built), budget(built[shown[p]].summary) if shown[p] in built
+    won = stability.chosen(_reading_table(built))   # the rule's table, computed once for the rows
+    shown = {p: _shown_preset(p, won) for _, _, p in TABLES}
+    tables = [[t, task, _preset_cell(p, won), budget(built[shown[p]].summary) if shown[p] in built
                else "not yet rebuilt", len(built[shown[p]].summary) if shown[p] in built else "—"]
               for t, task, p in TABLES]
     return ["## Tables 1–3: the paper's budgets", "",
